@@ -37,6 +37,134 @@ class SimResult:
         return Recording({c: v[k].copy() for c, v in log.items()}, name=name, meta=dict(self.meta))
 
 
+class ClosedLoop:
+    """The drive + motor state of a batch of n motors, advanced one speed-loop period (1 ms) per `step`.
+
+    `simulate()` loops it offline; the sim node steps it in real time with n = 1.
+    """
+
+    def __init__(self, params: SimParams, effects: Effects | None = None, n: int | None = None,
+                 seed: int = 0, theta0_rad=None):
+        params.validate()
+        n = n or params.batch_size()
+        self.n = n
+        p = params.broadcast(n)
+        fx = (effects or Effects()).broadcast(n)
+        self.effects = fx
+        self.rng = np.random.default_rng(seed)
+        self.dt = float(np.asarray(params.current_pi.ts_s).ravel()[0])
+        self.ts_speed = float(np.asarray(params.speed_pi.ts_s).ravel()[0])
+        self.sub = int(round(self.ts_speed / self.dt))
+        self.pp = pp = params.motor.pole_pairs
+        # true plant (nominal data x parameter-mismatch effect)
+        self.rs = p.motor.rs_ohm * fx.rs_scale
+        self.ls = p.motor.ls_h * fx.ls_scale
+        self.psi = p.motor.psi_wb * fx.psi_scale
+        self.jt = (p.motor.jm_kgm2 + p.load.jd_kgm2) * fx.j_scale
+        self.b_tot = p.motor.bm_nms + fx.viscous_nms
+        self.kt = 1.5 * pp * self.psi
+        # controllers
+        self.kp_w, self.ki_w, self.i_max = p.speed_pi.kp_a_per_rad_s, p.speed_pi.ki_a_per_rad, p.speed_pi.i_max_a
+        self.kp_i, self.ki_i = p.current_pi.kp_v_per_a, p.current_pi.ki_v_per_as
+        self.v_max = p.drive.v_max_v
+        self.gain_err = bool(np.any(fx.current_gain_alpha != 1) or np.any(fx.current_gain_beta != 1))
+        self.off_ab = fx.current_offset_alpha_a + 1j * fx.current_offset_beta_a
+        self.rot_off = np.exp(1j * fx.angle_offset_rad)
+        self.delay_steps = np.rint(fx.input_delay_s / self.dt).astype(int)
+        self.d_max = int(self.delay_steps.max()) if n else 0
+        self.vbuf = np.zeros((self.d_max + 1, n), dtype=complex)
+        self.cols = np.arange(n)
+        self.any_dead = bool(np.any(fx.dead_time_v > 0))
+        self.any_cog = bool(np.any(fx.cogging_nm != 0))
+        self.any_coul = bool(np.any(fx.coulomb_nm != 0))
+        # states
+        self.i_dq = np.zeros(n, dtype=complex)
+        self.omega = np.zeros(n)
+        th = self.rng.uniform(0, 2 * np.pi, n) if theta0_rad is None else np.broadcast_to(theta0_rad, (n,))
+        self.theta_m = np.asarray(th, float) / pp
+        self.integ_w = np.zeros(n)
+        self.integ_i = np.zeros(n, dtype=complex)
+        self.iq_ref = np.zeros(n)
+        self.v_ab_cmd = np.zeros(n, dtype=complex)
+        self.k = 0
+
+    def _measured(self, i_dq_now, rot_e):
+        i_ab = i_dq_now * rot_e
+        if self.gain_err:
+            i_ab = self.effects.current_gain_alpha * i_ab.real + 1j * self.effects.current_gain_beta * i_ab.imag
+        return i_ab + self.off_ab
+
+    def observe(self, ref_rpm) -> dict:
+        """What the drive logs now, in the lab CSV's columns (noise-free; see `_finish_logs`)."""
+        rot_e = np.exp(1j * self.pp * self.theta_m)
+        i_ab_m = self._measured(self.i_dq, rot_e)
+        rot_m = rot_e * self.rot_off
+        i_dq_m = i_ab_m / rot_m
+        v_dq_cmd = self.v_ab_cmd / rot_m
+        return dict(t=self.k * self.ts_speed, ia=i_ab_m.real, ib=i_ab_m.imag, va=self.v_ab_cmd.real,
+                    vb=self.v_ab_cmd.imag, theta_e=np.angle(rot_m) % (2 * np.pi),
+                    omega=self.omega * RPM_PER_RAD_S, r=ref_rpm, id=i_dq_m.real, iq=i_dq_m.imag,
+                    vd=v_dq_cmd.real, vq=v_dq_cmd.imag)
+
+    def step(self, ref_rad_s) -> None:
+        """Advance one speed-loop period with the given speed reference (rad/s, per motor or scalar)."""
+        fx, dt, pp = self.effects, self.dt, self.pp
+        # --- speed loop (1 kHz) on the encoder speed, conditional-integration anti-windup
+        err_w = ref_rad_s - self.omega
+        u = self.kp_w * err_w + self.integ_w
+        self.iq_ref = iq_ref = np.clip(u, -self.i_max, self.i_max)
+        unsat = (u == iq_ref) | (np.sign(err_w) != np.sign(u))
+        self.integ_w = self.integ_w + np.where(unsat, self.ki_w * self.ts_speed * err_w, 0.0)
+
+        i_dq, omega, theta_m, integ_i = self.i_dq, self.omega, self.theta_m, self.integ_i
+        kp_i, ki_i, v_max = self.kp_i, self.ki_i, self.v_max
+        for _ in range(self.sub):
+            rot_e = np.exp(1j * pp * theta_m)
+            rot_m = rot_e * self.rot_off
+            # --- current loop on the measured currents, in the drive's (encoder) frame
+            i_dq_m = self._measured(i_dq, rot_e) / rot_m
+            err_i = 1j * iq_ref - i_dq_m
+            v_dq = kp_i * err_i + integ_i
+            mag = np.abs(v_dq)
+            over = mag > v_max
+            if np.any(over):
+                v_dq = v_dq * np.where(over, v_max / np.maximum(mag, 1e-12), 1.0)
+                integ_i = np.where(over, v_dq - kp_i * err_i, integ_i + ki_i * dt * err_i)
+            else:
+                integ_i = integ_i + ki_i * dt * err_i
+            v_ab_cmd = v_dq * rot_m
+            # --- inverter: delay and dead-time
+            if self.d_max:
+                self.vbuf = np.roll(self.vbuf, 1, axis=0)
+                self.vbuf[0] = v_ab_cmd
+                v_ab = self.vbuf[self.delay_steps, self.cols]
+            else:
+                v_ab = v_ab_cmd
+            if self.any_dead:
+                i_ab = i_dq * rot_e
+                ia = i_ab.real
+                ib = -0.5 * ia + 0.8660254037844386 * i_ab.imag
+                ic = -ia - ib
+                ea, eb, ec = (-fx.dead_time_v * np.tanh(x / fx.dead_time_band_a) for x in (ia, ib, ic))
+                v_ab = v_ab + ((2 * ea - eb - ec) / 3.0 + 1j * (eb - ec) / np.sqrt(3.0))
+            # --- electrical plant, exact for frozen speed
+            we = pp * omega
+            a = -self.rs / self.ls - 1j * we
+            ea_dt = np.exp(a * dt)
+            u_in = (v_ab / rot_e - 1j * we * self.psi) / self.ls
+            i_dq = ea_dt * i_dq + (ea_dt - 1.0) / a * u_in
+            # --- mechanics (semi-implicit Euler)
+            torque = self.kt * i_dq.imag - self.b_tot * omega
+            if self.any_coul:
+                torque = torque - fx.coulomb_nm * np.tanh(omega / fx.coulomb_band_rad_s)
+            if self.any_cog:
+                torque = torque - fx.cogging_nm * np.sin(fx.cogging_periods * theta_m + fx.cogging_phase_rad)
+            omega = omega + dt * torque / self.jt
+            theta_m = theta_m + dt * omega
+        self.i_dq, self.omega, self.theta_m, self.integ_i, self.v_ab_cmd = i_dq, omega, theta_m, integ_i, v_ab_cmd
+        self.k += 1
+
+
 def simulate(params: SimParams, ref_rpm: np.ndarray, effects: Effects | None = None, seed: int = 0,
              log_1khz: bool = False, theta0_rad=None) -> SimResult:
     """Run n motors (batch axis of params / ref_rpm) through the reference profile.
@@ -45,152 +173,43 @@ def simulate(params: SimParams, ref_rpm: np.ndarray, effects: Effects | None = N
     """
     ref_rpm = np.atleast_2d(np.asarray(ref_rpm, dtype=float))
     if not np.all(np.isfinite(ref_rpm)):
-        raise ValueError("reference contains NaN/inf; give finite speeds in rpm")
+        bad = np.argwhere(~np.isfinite(ref_rpm))[0]
+        raise ValueError(f"reference contains NaN/inf (motor {bad[0]}, step {bad[1]}); give finite speeds in rpm")
     n, k_steps = ref_rpm.shape
-    params.validate()
-    p = params.broadcast(n)
-    fx = (effects or Effects()).broadcast(n)
-    rng = np.random.default_rng(seed)
-
-    dt = float(np.asarray(params.current_pi.ts_s).ravel()[0])
-    ts_speed = float(np.asarray(params.speed_pi.ts_s).ravel()[0])
-    sub = int(round(ts_speed / dt))
-    dec_100 = int(round(0.01 / ts_speed))
-    pp = params.motor.pole_pairs
-
-    # true plant (nominal data x parameter-mismatch effect)
-    rs = p.motor.rs_ohm * fx.rs_scale
-    ls = p.motor.ls_h * fx.ls_scale
-    psi = p.motor.psi_wb * fx.psi_scale
-    jt = (p.motor.jm_kgm2 + p.load.jd_kgm2) * fx.j_scale
-    b_tot = p.motor.bm_nms + fx.viscous_nms
-    kt = 1.5 * pp * psi
-    # controllers
-    kp_w, ki_w, i_max = p.speed_pi.kp_a_per_rad_s, p.speed_pi.ki_a_per_rad, p.speed_pi.i_max_a
-    kp_i, ki_i = p.current_pi.kp_v_per_a, p.current_pi.ki_v_per_as
-    v_max = p.drive.v_max_v
-    gain_a, gain_b = fx.current_gain_alpha, fx.current_gain_beta
-    off_ab = fx.current_offset_alpha_a + 1j * fx.current_offset_beta_a
-    rot_off = np.exp(1j * fx.angle_offset_rad)
-    delay_steps = np.rint(fx.input_delay_s / dt).astype(int)
-    d_max = int(delay_steps.max()) if n else 0
-    vbuf = np.zeros((d_max + 1, n), dtype=complex)
-    cols = np.arange(n)
-    dead = fx.dead_time_v
-    any_dead = bool(np.any(dead > 0))
-    any_cog = bool(np.any(fx.cogging_nm != 0))
-    any_coul = bool(np.any(fx.coulomb_nm != 0))
-    gain_err = bool(np.any(gain_a != 1) or np.any(gain_b != 1))
-
-    # states
-    i_dq = np.zeros(n, dtype=complex)
-    omega = np.zeros(n)
-    theta_m = rng.uniform(0, 2 * np.pi, n) / pp if theta0_rad is None else np.broadcast_to(theta0_rad, (n,)) / pp
-    integ_w = np.zeros(n)
-    integ_i = np.zeros(n, dtype=complex)
-    iq_ref = np.zeros(n)
-    v_ab_cmd = np.zeros(n, dtype=complex)
-
+    plant = ClosedLoop(params, effects, n, seed, theta0_rad)
+    dec_100 = int(round(0.01 / plant.ts_speed))
     n_log = (k_steps + dec_100 - 1) // dec_100
     out = {c: np.empty((n, n_log)) for c in LOG_COLUMNS}
     out1k = {c: np.empty((n, k_steps)) for c in LOG_COLUMNS} if log_1khz else None
     omega_true = np.empty((n, n_log))
     ref_rad_s = ref_rpm * RAD_S_PER_RPM
-
-    def measured(i_dq_now, rot_e):
-        i_ab = i_dq_now * rot_e
-        if gain_err:
-            i_ab = gain_a * i_ab.real + 1j * gain_b * i_ab.imag
-        return i_ab + off_ab
-
     for k in range(k_steps):
-        # --- speed loop (1 kHz) on the encoder speed
-        err_w = ref_rad_s[:, k] - omega
-        u = kp_w * err_w + integ_w
-        iq_ref = np.clip(u, -i_max, i_max)
-        unsat = (u == iq_ref) | (np.sign(err_w) != np.sign(u))
-        integ_w = integ_w + np.where(unsat, ki_w * ts_speed * err_w, 0.0)
-
         if k % dec_100 == 0 or log_1khz:
-            rot_e = np.exp(1j * pp * theta_m)
-            i_ab_m = measured(i_dq, rot_e)
-            rot_m = rot_e * rot_off
-            i_dq_m = i_ab_m / rot_m
-            v_dq_cmd = v_ab_cmd / rot_m
-            row = dict(t=k * ts_speed, ia=i_ab_m.real, ib=i_ab_m.imag, va=v_ab_cmd.real, vb=v_ab_cmd.imag,
-                       theta_e=np.angle(rot_m) % (2 * np.pi), omega=omega * RPM_PER_RAD_S, r=ref_rpm[:, k],
-                       id=i_dq_m.real, iq=i_dq_m.imag, vd=v_dq_cmd.real, vq=v_dq_cmd.imag)
+            row = plant.observe(ref_rpm[:, k])
             if k % dec_100 == 0:
                 j = k // dec_100
                 for c in LOG_COLUMNS:
                     out[c][:, j] = row[c]
-                omega_true[:, j] = omega
+                omega_true[:, j] = plant.omega
             if log_1khz:
                 for c in LOG_COLUMNS:
                     out1k[c][:, k] = row[c]
-
-        for _ in range(sub):
-            rot_e = np.exp(1j * pp * theta_m)
-            rot_m = rot_e * rot_off
-            # --- current loop on the measured currents, in the drive's (encoder) frame
-            i_dq_m = measured(i_dq, rot_e) / rot_m
-            err_i = 1j * iq_ref - i_dq_m
-            v_dq = kp_i * err_i + integ_i
-            mag = np.abs(v_dq)
-            over = mag > v_max
-            if np.any(over):
-                scale = np.where(over, v_max / np.maximum(mag, 1e-12), 1.0)
-                v_dq = v_dq * scale
-                integ_i = np.where(over, v_dq - kp_i * err_i, integ_i + ki_i * dt * err_i)
-            else:
-                integ_i = integ_i + ki_i * dt * err_i
-            v_ab_cmd = v_dq * rot_m
-            # --- inverter: delay and dead-time
-            if d_max:
-                vbuf = np.roll(vbuf, 1, axis=0)
-                vbuf[0] = v_ab_cmd
-                v_ab = vbuf[delay_steps, cols]
-            else:
-                v_ab = v_ab_cmd
-            if any_dead:
-                i_ab = i_dq * rot_e
-                ia = i_ab.real
-                ib = -0.5 * ia + 0.8660254037844386 * i_ab.imag
-                ic = -ia - ib
-                ea, eb, ec = (-dead * np.tanh(x / fx.dead_time_band_a) for x in (ia, ib, ic))
-                v_ab = v_ab + ((2 * ea - eb - ec) / 3.0 + 1j * (eb - ec) / np.sqrt(3.0))
-            # --- electrical plant, exact for frozen speed
-            we = pp * omega
-            a = -rs / ls - 1j * we
-            ea_dt = np.exp(a * dt)
-            u_in = (v_ab / rot_e - 1j * we * psi) / ls
-            i_dq = ea_dt * i_dq + (ea_dt - 1.0) / a * u_in
-            # --- mechanics
-            torque = kt * i_dq.imag - b_tot * omega
-            if any_coul:
-                torque = torque - fx.coulomb_nm * np.tanh(omega / fx.coulomb_band_rad_s)
-            if any_cog:
-                torque = torque - fx.cogging_nm * np.sin(fx.cogging_periods * theta_m + fx.cogging_phase_rad)
-            omega = omega + dt * torque / jt
-            theta_m = theta_m + dt * omega
-
-    _finish_logs(out, fx, rng)
+        plant.step(ref_rad_s[:, k])
+    _finish_logs(out, plant.effects, plant.rng)
     if out1k is not None:
-        _finish_logs(out1k, fx, rng)
-    meta = {"effects": fx.active() if effects is not None else [], "seed": seed, "n": n}
+        _finish_logs(out1k, plant.effects, plant.rng)
+    meta = {"effects": effects.active() if effects is not None else [], "seed": seed, "n": n}
     return SimResult(out, out1k, omega_true, meta)
 
 
 def _finish_logs(log, fx: Effects, rng):
     """Sensor noise and encoder speed resolution, applied to what is logged (the control saw clean data)."""
-    n = log["ia"].shape[0]
     q = fx.encoder_quant_rpm[:, None]
     log["omega"] = np.where(q > 0, np.round(log["omega"] / np.where(q > 0, q, 1.0)) * q, log["omega"])
     for c, s in (("ia", fx.current_noise_a), ("ib", fx.current_noise_a),
                  ("va", fx.voltage_noise_v), ("vb", fx.voltage_noise_v)):
         if np.any(s > 0):
             log[c] = log[c] + s[:, None] * rng.standard_normal(log[c].shape)
-    del n
 
 
 def simulate_recordings(params: SimParams, ref_rpm: np.ndarray, effects: Effects | None = None,
