@@ -50,7 +50,8 @@ class Recording:
         return Recording({k: v[start:stop] for k, v in self.columns.items()}, self.name, dict(self.meta))
 
 
-def read_csv(path: str | os.PathLike, required=REQUIRED) -> Recording:
+def read_csv(path: str | os.PathLike, required=REQUIRED, keep_extra: bool = False) -> Recording:
+    """Read a lab CSV; `keep_extra` keeps unknown numeric columns too (e.g. estimate files)."""
     path = Path(path)
     if not path.exists():
         raise RecordingError(f"{path}: no such file")
@@ -67,7 +68,7 @@ def read_csv(path: str | os.PathLike, required=REQUIRED) -> Recording:
     if not body:
         raise RecordingError(f"{path}: header only, no samples")
     cols = {}
-    wanted = [c for c in header if c in UNITS]
+    wanted = [c for c in header if c in UNITS or keep_extra]
     for c in wanted:
         j = header.index(c)
         vals = np.empty(len(body))
@@ -76,7 +77,8 @@ def read_csv(path: str | os.PathLike, required=REQUIRED) -> Recording:
                 vals[i] = float(row[j])
             except (ValueError, IndexError):
                 raise RecordingError(f"{path}: column {c!r} row {i + 2}: non-numeric value "
-                                     f"{row[j] if j < len(row) else '<missing>'!r}; expected a number in {UNITS[c]}") from None
+                                     f"{row[j] if j < len(row) else '<missing>'!r}; expected a number in "
+                                     f"{UNITS.get(c, 'the column unit')}") from None
         if c in required and not np.all(np.isfinite(vals)):
             bad = int(np.flatnonzero(~np.isfinite(vals))[0])
             raise RecordingError(f"{path}: column {c!r} row {bad + 2}: NaN/inf in a required column")

@@ -27,3 +27,17 @@ CLOCK = "/clock"
 
 def estimate_topic(name: str) -> str:
     return ESTIMATE_PREFIX + name
+
+
+#: QoS of each topic as plain data (bldc_core.rosqos builds the rclpy profiles; docs/interfaces.md
+#: has the measurement behind them). The 1 kHz stream is published in catch-up bursts after a machine
+#: stall, so it is reliable with a 1 s deep history: best-effort SensorData lost samples in the bursts.
+#: A reliable publisher still serves best-effort (SensorData) subscribers, losslessly only when reliable.
+QOS = {
+    "samples": {"reliability": "reliable", "history": "keep_last", "depth": 1000, "durability": "volatile"},
+    "estimate": {"reliability": "reliable", "history": "keep_last", "depth": 100, "durability": "volatile"},
+    "speed_ref": {"reliability": "reliable", "history": "keep_last", "depth": 10, "durability": "volatile"},
+    "clock": {"reliability": "reliable", "history": "keep_last", "depth": 1, "durability": "volatile"},
+    # best-effort, shallow: for tools that only want a live view and must never slow the stream down
+    "sensor_data": {"reliability": "best_effort", "history": "keep_last", "depth": 5, "durability": "volatile"},
+}

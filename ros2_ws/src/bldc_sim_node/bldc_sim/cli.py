@@ -12,6 +12,9 @@ import numpy as np
 def register(sub, bench):
     sim = sub.add_parser("sim", help="simulate the motor")
     simsub = sim.add_subparsers(dest="sim_command", metavar="ACTION")
+    from bldc_sim_node.bench import register as register_node  # `sim node`, `bench sim-node` (rclpy on use)
+
+    register_node(simsub, bench)
 
     run = simsub.add_parser("run", help="one closed-loop run written in the lab's CSV format")
     run.add_argument("--profile", default="fixed", help="training | random_steps | fixed | file")

@@ -36,13 +36,16 @@ class EffectRanges:
     input_delay_s: tuple = (0.0, 0.0)
     current_noise_a: tuple = (0.0, 0.0)
     voltage_noise_v: tuple = (0.0, 0.0)
+    voltage_quant_v: tuple = (0.0, 0.0)
+    trip_rate_hz: tuple = (0.0, 0.0)
 
     @classmethod
     def lab(cls) -> "EffectRanges":
         """Moderate magnitudes seen on small FOC drives (dead-time, friction, sensor errors, noise)."""
         return cls(dead_time_v=(0.0, 0.4), coulomb_nm=(0.0, 0.02), cogging_nm=(0.0, 0.004),
                    current_offset_a=(0.0, 0.02), current_gain_err=(0.0, 0.03), input_delay_s=(0.0, 2e-4),
-                   current_noise_a=(0.0, 0.02), voltage_noise_v=(0.0, 0.05))
+                   current_noise_a=(0.0, 0.02), voltage_noise_v=(0.0, 0.05), voltage_quant_v=(0.0, 0.15),
+                   trip_rate_hz=(0.0, 0.3))
 
 
 def sample_effects(n: int, rng: np.random.Generator, r: EffectRanges) -> Effects:
@@ -57,7 +60,8 @@ def sample_effects(n: int, rng: np.random.Generator, r: EffectRanges) -> Effects
                    current_offset_alpha_a=sym(r.current_offset_a), current_offset_beta_a=sym(r.current_offset_a),
                    current_gain_alpha=1 + sym(r.current_gain_err), current_gain_beta=1 + sym(r.current_gain_err),
                    input_delay_s=u(r.input_delay_s), current_noise_a=u(r.current_noise_a),
-                   voltage_noise_v=u(r.voltage_noise_v))
+                   voltage_noise_v=u(r.voltage_noise_v), voltage_quant_v=u(r.voltage_quant_v),
+                   trip_rate_hz=u(r.trip_rate_hz))
 
 
 @dataclass

@@ -42,6 +42,12 @@ class Effects:
     current_noise_a: float = 0.0
     voltage_noise_v: float = 0.0
     encoder_quant_rpm: float = 3.0
+    # resolution of the logged dq voltage command (the drive's fixed-point Vqd; the lab board's is ~0.117 V)
+    voltage_quant_v: float = 0.0
+    # drive trips: PWM off (phases open, current zero, controllers reset) at a Poisson rate, the motor
+    # coasts for about trip_duration_s, the drive's speed reading freezes, then control resumes
+    trip_rate_hz: float = 0.0
+    trip_duration_s: float = 0.15
 
     def broadcast(self, n: int) -> "Effects":
         return replace(self, **{f.name: np.broadcast_to(np.asarray(getattr(self, f.name), float), (n,)).copy()
@@ -69,6 +75,8 @@ EFFECT_GROUPS = {
     "input_delay": ("input_delay_s",),
     "angle_offset": ("angle_offset_rad",),
     "sensor_noise": ("current_noise_a", "voltage_noise_v"),
+    "voltage_quantisation": ("voltage_quant_v",),
+    "drive_trip": ("trip_rate_hz",),
 }
 EFFECT_NAMES = tuple(EFFECT_GROUPS)
 
@@ -85,7 +93,8 @@ def effects_from_mapping(mapping: dict, base: Effects | None = None) -> Effects:
     for name in ("dead_time_band_a", "coulomb_band_rad_s", "rs_scale", "ls_scale", "psi_scale", "j_scale"):
         if np.any(np.asarray(getattr(e, name)) <= 0):
             raise ValueError(f"effect parameter {name!r} must be > 0, got {getattr(e, name)!r}")
-    for name in ("input_delay_s", "current_noise_a", "voltage_noise_v", "encoder_quant_rpm", "dead_time_v"):
+    for name in ("input_delay_s", "current_noise_a", "voltage_noise_v", "encoder_quant_rpm", "dead_time_v",
+                 "voltage_quant_v", "trip_rate_hz", "trip_duration_s"):
         if np.any(np.asarray(getattr(e, name)) < 0):
             raise ValueError(f"effect parameter {name!r} must be >= 0, got {getattr(e, name)!r}")
     return e

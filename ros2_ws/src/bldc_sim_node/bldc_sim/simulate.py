@@ -72,7 +72,8 @@ class ClosedLoop:
         self.rot_off = np.exp(1j * fx.angle_offset_rad)
         self.delay_steps = np.rint(fx.input_delay_s / self.dt).astype(int)
         self.d_max = int(self.delay_steps.max()) if n else 0
-        self.vbuf = np.zeros((self.d_max + 1, n), dtype=complex)
+        self.vbuf = np.zeros((self.d_max + 1, n), dtype=complex)  # ring buffer of voltage commands
+        self.vptr = 0
         self.cols = np.arange(n)
         self.any_dead = bool(np.any(fx.dead_time_v > 0))
         self.any_cog = bool(np.any(fx.cogging_nm != 0))
@@ -86,6 +87,9 @@ class ClosedLoop:
         self.integ_i = np.zeros(n, dtype=complex)
         self.iq_ref = np.zeros(n)
         self.v_ab_cmd = np.zeros(n, dtype=complex)
+        self.any_trip = bool(np.any(fx.trip_rate_hz > 0))
+        self.trip_left = np.zeros(n, dtype=int)  # speed-loop periods left in the current trip
+        self.omega_reading = self.omega.copy()    # the drive's speed reading (frozen during a trip)
         self.k = 0
 
     def _measured(self, i_dq_now, rot_e):
@@ -103,12 +107,21 @@ class ClosedLoop:
         v_dq_cmd = self.v_ab_cmd / rot_m
         return dict(t=self.k * self.ts_speed, ia=i_ab_m.real, ib=i_ab_m.imag, va=self.v_ab_cmd.real,
                     vb=self.v_ab_cmd.imag, theta_e=np.angle(rot_m) % (2 * np.pi),
-                    omega=self.omega * RPM_PER_RAD_S, r=ref_rpm, id=i_dq_m.real, iq=i_dq_m.imag,
+                    omega=(self.omega_reading if self.any_trip else self.omega) * RPM_PER_RAD_S, r=ref_rpm, id=i_dq_m.real, iq=i_dq_m.imag,
                     vd=v_dq_cmd.real, vq=v_dq_cmd.imag)
 
     def step(self, ref_rad_s) -> None:
         """Advance one speed-loop period with the given speed reference (rad/s, per motor or scalar)."""
         fx, dt, pp = self.effects, self.dt, self.pp
+        tripped = None
+        if self.any_trip:
+            start = (self.trip_left == 0) & (self.rng.random(self.n) < fx.trip_rate_hz * self.ts_speed)
+            dur = fx.trip_duration_s * self.rng.uniform(0.5, 1.5, self.n) / self.ts_speed
+            self.trip_left = np.where(start, np.maximum(1, dur.astype(int)), np.maximum(0, self.trip_left - 1))
+            tripped = self.trip_left > 0
+            self.omega_reading = np.where(tripped, self.omega_reading, self.omega)
+            self.integ_w = np.where(tripped, 0.0, self.integ_w)
+            self.integ_i = np.where(tripped, 0.0, self.integ_i)
         # --- speed loop (1 kHz) on the encoder speed, conditional-integration anti-windup
         err_w = ref_rad_s - self.omega
         u = self.kp_w * err_w + self.integ_w
@@ -135,9 +148,9 @@ class ClosedLoop:
             v_ab_cmd = v_dq * rot_m
             # --- inverter: delay and dead-time
             if self.d_max:
-                self.vbuf = np.roll(self.vbuf, 1, axis=0)
-                self.vbuf[0] = v_ab_cmd
-                v_ab = self.vbuf[self.delay_steps, self.cols]
+                self.vptr = (self.vptr + 1) % (self.d_max + 1)
+                self.vbuf[self.vptr] = v_ab_cmd
+                v_ab = self.vbuf[(self.vptr - self.delay_steps) % (self.d_max + 1), self.cols]
             else:
                 v_ab = v_ab_cmd
             if self.any_dead:
@@ -147,12 +160,17 @@ class ClosedLoop:
                 ic = -ia - ib
                 ea, eb, ec = (-fx.dead_time_v * np.tanh(x / fx.dead_time_band_a) for x in (ia, ib, ic))
                 v_ab = v_ab + ((2 * ea - eb - ec) / 3.0 + 1j * (eb - ec) / np.sqrt(3.0))
-            # --- electrical plant, exact for frozen speed
+            # --- electrical plant, exact for frozen speed; the inverter holds v_ab while the rotor
+            # turns, so the rotor-frame voltage is taken at the mid-step angle
             we = pp * omega
             a = -self.rs / self.ls - 1j * we
             ea_dt = np.exp(a * dt)
-            u_in = (v_ab / rot_e - 1j * we * self.psi) / self.ls
+            u_in = (v_ab / (rot_e * np.exp(0.5j * we * dt)) - 1j * we * self.psi) / self.ls
             i_dq = ea_dt * i_dq + (ea_dt - 1.0) / a * u_in
+            if tripped is not None:  # open phases: no current (back-EMF below the bus voltage)
+                i_dq = np.where(tripped, 0.0, i_dq)
+                v_ab_cmd = np.where(tripped, 0.0, v_ab_cmd)
+                integ_i = np.where(tripped, 0.0, integ_i)
             # --- mechanics (semi-implicit Euler)
             torque = self.kt * i_dq.imag - self.b_tot * omega
             if self.any_coul:
@@ -203,7 +221,16 @@ def simulate(params: SimParams, ref_rpm: np.ndarray, effects: Effects | None = N
 
 
 def _finish_logs(log, fx: Effects, rng):
-    """Sensor noise and encoder speed resolution, applied to what is logged (the control saw clean data)."""
+    """Log resolution and sensor noise, applied to what is logged (the control saw clean data)."""
+    if np.any(fx.voltage_quant_v > 0):  # fixed-point Vqd: quantised in the drive's dq frame
+        q = np.where(fx.voltage_quant_v > 0, fx.voltage_quant_v, 1.0)[:, None]
+        rot = np.exp(1j * log["theta_e"])
+        v = (log["va"] + 1j * log["vb"]) / rot
+        vq = (np.floor(v.real / q) + 0.5) * q + 1j * (np.floor(v.imag / q) + 0.5) * q
+        v = np.where(fx.voltage_quant_v[:, None] > 0, vq, v)
+        log["vd"], log["vq"] = v.real, v.imag
+        v = v * rot
+        log["va"], log["vb"] = v.real, v.imag
     q = fx.encoder_quant_rpm[:, None]
     log["omega"] = np.where(q > 0, np.round(log["omega"] / np.where(q > 0, q, 1.0)) * q, log["omega"])
     for c, s in (("ia", fx.current_noise_a), ("ib", fx.current_noise_a),

@@ -1,0 +1,233 @@
+"""Calibration of the EKF: motor parameters from recorded runs, then Q / P0 by optimisation.
+
+1. Motor identification (`identify_motor`), with the encoder as the reference:
+   * electrical (Rs, Ls, psi): least squares on the *voltage replay* of the PMSM voltage equation in
+     the encoder's rotor frame, v_dq = Rs i_dq + Ls (di_dq/dt + j w_e i_dq) + j w_e psi. The recorded
+     currents and encoder speed are replayed through the model and the predicted voltage is fitted
+     to the recorded voltage command. The voltage is the noisy signal (the current loop's PI output
+     jitters by +-0.4 V between samples while the current barely moves), so it is the regressand;
+     a soft-L1 loss keeps speed-step transients from dominating. `replay_currents` does the converse
+     check (recorded voltage -> simulated currents) with the filter's own discretisation.
+   * mechanical (J, B, Coulomb): least squares on the integrated torque balance
+     J (w[k+N] - w[k]) = sum(kt iq - B w - Tc sgn w) T over windows of N samples.
+2. Noise tuning (`tune`): Optuna TPE over log10 of q_id, q_iq, q_omega, q_theta, r and the P0
+   diagonal, minimising the speed RMSE (first 2000 samples, the paper's score) on the validation
+   recording only; every trial also restarts the filter at a few points inside the run (filter at
+   rest, motor spinning), so the tuned noise must re-acquire the speed, not only track it.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, replace
+
+import numpy as np
+
+from bldc_core.estimator import Sample
+from bldc_core.metrics import PAPER_WINDOW
+from bldc_core.units import RAD_S_PER_RPM, RPM_PER_RAD_S
+
+from .filter import EKF, EKFConfig
+
+
+# --- signals in the encoder frame -------------------------------------------------------------------
+
+def dq_signals(rec, pole_pairs: int = 7) -> dict:
+    """Rotor-frame currents/voltages from alpha-beta and the encoder angle; speeds in rad/s."""
+    th = np.asarray(rec["theta_e"], float)
+    rot = np.exp(-1j * th)
+    i = (np.asarray(rec["ia"]) + 1j * np.asarray(rec["ib"])) * rot
+    v = (np.asarray(rec["va"]) + 1j * np.asarray(rec["vb"])) * rot
+    w = np.asarray(rec["omega"], float) * RAD_S_PER_RPM
+    t = np.asarray(rec["t"], float)
+    return {"t": t, "i": i, "v": v, "w": w, "we": pole_pairs * w, "theta": th}
+
+
+def _didt(i, t):
+    """Central difference of the rotor-frame current (one-sided at the ends)."""
+    return np.gradient(i, t)
+
+
+# --- electrical identification ------------------------------------------------------------------------
+
+def identify_electrical(recs, pole_pairs: int = 7, use_didt: bool = True, loss: str = "linear",
+                        f_scale_v: float = 0.3) -> dict:
+    """Rs, Ls, psi by least squares on the voltage equation over one or more recordings."""
+    from scipy.optimize import least_squares
+
+    rows_d, rows_q, yd, yq = [], [], [], []
+    for rec in recs:
+        s = dq_signals(rec, pole_pairs)
+        i, v, we = s["i"], s["v"], s["we"]
+        di = _didt(i, s["t"]) if use_didt else np.zeros_like(i)
+        # v_d = Rs i_d + Ls (di_d/dt - we i_q);  v_q = Rs i_q + Ls (di_q/dt + we i_d) + we psi
+        rows_d.append(np.c_[i.real, di.real - we * i.imag, np.zeros_like(we)])
+        rows_q.append(np.c_[i.imag, di.imag + we * i.real, we])
+        yd.append(v.real)
+        yq.append(v.imag)
+    A = np.r_[np.concatenate(rows_d), np.concatenate(rows_q)]
+    y = np.r_[np.concatenate(yd), np.concatenate(yq)]
+    x_lin, *_ = np.linalg.lstsq(A, y, rcond=None)
+    # parameters scaled to O(1) for the robust fit
+    scale = np.array([1.0, 1e-3, 1e-2])
+    res = least_squares(lambda z: A @ (z * scale) - y, np.maximum(x_lin / scale, 1e-3), loss=loss,
+                        f_scale=f_scale_v, bounds=(1e-4, np.inf))
+    x = res.x * scale
+    resid = A @ x - y
+    return {"rs_ohm": float(x[0]), "ls_h": float(x[1]), "psi_wb": float(x[2]),
+            "linear_ls": {"rs_ohm": float(x_lin[0]), "ls_h": float(x_lin[1]), "psi_wb": float(x_lin[2])},
+            "voltage_rms_residual_v": float(np.sqrt(np.mean(resid ** 2))), "n_samples": int(len(y) // 2)}
+
+
+def replay_currents(rec, rs_ohm: float, ls_h: float, psi_wb: float, pole_pairs: int = 7,
+                    ts_s: float = 0.01, hold: str = "foh") -> dict:
+    """Voltage replay: recorded voltage + encoder speed/angle through the filter's exact electrical
+    discretisation, open loop from the first measured current. Returns the simulated currents and
+    their RMS error against the recorded ones (A)."""
+    cfg = EKFConfig(rs_ohm=rs_ohm, ls_h=ls_h, psi_wb=psi_wb, pole_pairs=pole_pairs, ts_s=ts_s, input_hold=hold)
+    ekf = EKF(cfg)
+    th = np.asarray(rec["theta_e"], float)
+    w = np.asarray(rec["omega"], float) * RAD_S_PER_RPM
+    vab = np.asarray(rec["va"]) + 1j * np.asarray(rec["vb"])
+    iab = np.asarray(rec["ia"]) + 1j * np.asarray(rec["ib"])
+    i_dq = iab[0] * np.exp(-1j * th[0])
+    sim = np.empty(len(th), complex)
+    sim[0] = iab[0]
+    for k in range(1, len(th)):
+        x = np.array([i_dq.real, i_dq.imag, w[k - 1], th[k - 1]])
+        xn, _ = ekf.predict_state(x, vab[k - 1], vab[k])
+        i_dq = complex(xn[0], xn[1]) * np.exp(1j * (xn[3] - th[k]))  # re-align to the encoder angle
+        sim[k] = i_dq * np.exp(1j * th[k])
+    err = sim - iab
+    return {"i_sim": sim, "current_rms_error_a": float(np.sqrt(np.mean(np.abs(err) ** 2))),
+            "current_rms_a": float(np.sqrt(np.mean(np.abs(iab) ** 2)))}
+
+
+# --- mechanical identification --------------------------------------------------------------------------
+
+def identify_mechanical(recs, psi_wb: float, pole_pairs: int = 7, window: int = 10) -> dict:
+    """J, B, Coulomb torque from J dw/dt = kt iq - B w - Tc sgn(w), integrated over `window` samples."""
+    kt = 1.5 * pole_pairs * psi_wb
+    A_all, y_all = [], []
+    for rec in recs:
+        s = dq_signals(rec, pole_pairs)
+        w, t = s["w"], s["t"]
+        T = np.r_[np.diff(t), np.median(np.diff(t))]
+
+        def cum(x):
+            return np.r_[0.0, np.cumsum(x * T)]
+        ciq, cw, cs = cum(s["i"].imag * kt), cum(w), cum(np.sign(w))
+        k = np.arange(0, len(w) - window)
+        A_all.append(np.c_[w[k + window] - w[k], cw[k + window] - cw[k], cs[k + window] - cs[k]])
+        y_all.append(ciq[k + window] - ciq[k])
+    A, y = np.concatenate(A_all), np.concatenate(y_all)
+    # torque impulse = J dw + B int w + Tc int sgn w  (linear in J, B, Tc)
+    x, *_ = np.linalg.lstsq(A, y, rcond=None)
+    resid = A @ x - y
+    return {"j_kgm2": float(x[0]), "b_nms": float(max(x[1], 0.0)), "coulomb_nm": float(max(x[2], 0.0)),
+            "b_nms_raw": float(x[1]), "coulomb_nm_raw": float(x[2]),
+            "impulse_rms_residual_nms": float(np.sqrt(np.mean(resid ** 2))), "window_samples": window}
+
+
+def identify_motor(recs, pole_pairs: int = 7) -> dict:
+    """Electrical then mechanical identification; a dict of EKFConfig fields plus diagnostics."""
+    recs = list(recs)
+    el = identify_electrical(recs, pole_pairs)
+    me = identify_mechanical(recs, el["psi_wb"], pole_pairs)
+    rep = [replay_currents(r, el["rs_ohm"], el["ls_h"], el["psi_wb"], pole_pairs) for r in recs]
+    return {"params": {"rs_ohm": el["rs_ohm"], "ls_h": el["ls_h"], "psi_wb": el["psi_wb"],
+                       "j_kgm2": me["j_kgm2"], "b_nms": me["b_nms"], "coulomb_nm": me["coulomb_nm"]},
+            "electrical": el, "mechanical": me,
+            "replay": [{"current_rms_error_a": r["current_rms_error_a"], "current_rms_a": r["current_rms_a"]} for r in rep]}
+
+
+# --- evaluation and tuning -----------------------------------------------------------------------------
+
+def _samples(rec):
+    return [Sample(*x) for x in zip(*(np.asarray(rec[c], float).tolist() for c in ("t", "va", "vb", "ia", "ib")))]
+
+
+def run_rpm(cfg: EKFConfig, samples) -> tuple[np.ndarray, int]:
+    """Run a fresh filter over prepared samples; estimate in rpm and the number of divergence resets."""
+    ekf = EKF(cfg)
+    out = np.empty(len(samples))
+    for k, s in enumerate(samples):
+        out[k] = ekf.step(s).omega_rad_s
+    return out * RPM_PER_RAD_S, ekf.resets
+
+
+def rmse_rpm(cfg: EKFConfig, rec, window: int = PAPER_WINDOW, samples=None) -> float:
+    est, _ = run_rpm(cfg, samples if samples is not None else _samples(rec))
+    e = est[:window] - np.asarray(rec["omega"], float)[:window]
+    return float(np.sqrt(np.mean(e ** 2))) if np.all(np.isfinite(e)) else float("inf")
+
+
+#: log10 search ranges of the tuned noise fields
+TUNE_SPACE = {"q_id_a2": (-4.0, 1.0), "q_iq_a2": (-4.0, 1.0), "q_omega_rad2_s2": (-3.0, 2.0),
+              "q_theta_rad2": (-6.0, -1.0), "p0_omega_rad2_s2": (0.0, 5.0), "p0_theta_rad2": (-1.0, 1.0)}
+FIXED_R_A2 = 1e-2  # only the ratios Q/R, P0/R matter to the gain; R is fixed and Q, P0 tuned
+
+
+#: restart points of the robustness term (every second of the validation run) and its windows
+RESTARTS = tuple(range(100, 1900, 100))
+RESTART_SETTLE = 100  # samples allowed for re-acquisition (1 s), not scored
+RESTART_SCORED = 200  # samples scored after that (2 s)
+
+
+def tuning_objective(cfg: EKFConfig, rec, samples=None, restarts=RESTARTS, restart_weight: float = 0.5) -> dict:
+    """RMSE over the paper's window, plus `restart_weight` x the mean RMSE of a filter restarted (at
+    rest) at each index in `restarts`, scored from RESTART_SETTLE to RESTART_SETTLE + RESTART_SCORED
+    samples after the restart: the tuned noise must re-acquire a spinning motor, not only track it."""
+    samples = samples if samples is not None else _samples(rec)
+    w = np.asarray(rec["omega"], float)
+    est, resets = run_rpm(cfg, samples)
+    e = est[:PAPER_WINDOW] - w[:PAPER_WINDOW]
+    main = float(np.sqrt(np.mean(e ** 2))) if np.all(np.isfinite(e)) else 1e4
+    rs = []
+    n = RESTART_SETTLE + RESTART_SCORED
+    for k0 in restarts:
+        seg, _ = run_rpm(cfg, samples[k0:k0 + n])
+        e = seg[RESTART_SETTLE:] - w[k0 + RESTART_SETTLE:k0 + n]
+        rs.append(float(np.sqrt(np.mean(e ** 2))) if e.size and np.all(np.isfinite(e)) else 1e4)
+    rest = float(np.mean(rs)) if rs else 0.0
+    return {"objective": main + restart_weight * rest, "rmse_rpm": main, "restart_rmse_rpm": rest,
+            "resets": resets}
+
+
+def tune(base: EKFConfig, rec, n_trials: int = 200, seed: int = 0, space: dict | None = None,
+         timeout_s: float | None = None, restart_weight: float = 0.5, log=None) -> dict:
+    """Optuna TPE over log10 of the noise fields in `space` on one recording (the validation run)."""
+    import optuna
+
+    space = dict(space or TUNE_SPACE)
+    samples = _samples(rec)
+    base = replace(base, r_a2=FIXED_R_A2)
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+
+    def cfg_of(params):
+        return replace(base, **{k: 10.0 ** v for k, v in params.items()})
+
+    def objective(trial):
+        params = {k: trial.suggest_float(k, lo, hi) for k, (lo, hi) in space.items()}
+        res = tuning_objective(cfg_of(params), rec, samples, restart_weight=restart_weight)
+        for k, v in res.items():
+            trial.set_user_attr(k, v)
+        return res["objective"]
+
+    study = optuna.create_study(direction="minimize", sampler=optuna.samplers.TPESampler(seed=seed))
+    # start from the base configuration, so the tuned result is never worse than it
+    study.enqueue_trial({k: float(np.clip(math.log10(getattr(base, k)), *space[k])) for k in space})
+    t0 = time.time()
+
+    def cb(study, trial):
+        if log is not None:
+            log(f"trial {trial.number}: objective {trial.value:.2f} (best {study.best_value:.2f})")
+    study.optimize(objective, n_trials=n_trials, timeout=timeout_s, callbacks=[cb])
+    best = cfg_of(study.best_params)
+    return {"config": best, "best": dict(study.best_trial.user_attrs), "n_trials": len(study.trials),
+            "wall_s": round(time.time() - t0, 1), "best_log10": study.best_params}
+
+
+def config_dict(cfg: EKFConfig) -> dict:
+    return asdict(cfg)

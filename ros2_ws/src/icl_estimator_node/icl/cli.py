@@ -1,0 +1,105 @@
+"""`bldc train`, `bldc icl export-onnx` and `bldc bench icl`."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+
+def register(sub, bench):
+    tr = sub.add_parser("train", help="train the transformer on simulated motors (never on real data)")
+    tr.add_argument("--config", help="JSON file with TrainConfig fields (see icl/train.py); defaults otherwise")
+    tr.add_argument("--out", required=True, help="checkpoint path (best by validation); <out>.last.pt is resumable")
+    tr.add_argument("--resume", help="checkpoint (.last.pt) to continue from")
+    tr.add_argument("--steps", type=int, help="override the number of optimiser steps")
+    tr.add_argument("--high-speed", action="store_true", help="0-4000 rpm training profiles")
+    tr.set_defaults(func=cmd_train)
+
+    ic = sub.add_parser("icl", help="transformer estimator tools")
+    icsub = ic.add_subparsers(dest="icl_command", metavar="ACTION")
+    ex = icsub.add_parser("export-onnx", help="export a checkpoint to ONNX and check it against torch")
+    ex.add_argument("checkpoint")
+    ex.add_argument("--out", required=True)
+    ex.set_defaults(func=cmd_export)
+
+    se = icsub.add_parser("sim-eval", help="RMSE on held-out simulated motors, by speed band")
+    se.add_argument("--checkpoint", help="default: the shipped checkpoint for the speed range")
+    se.add_argument("--high-speed", action="store_true", help="250-2500 rpm steps (default 50-400 rpm)")
+    se.add_argument("--n", type=int, default=200)
+    se.add_argument("--effects", default="lab", choices=("none", "lab"))
+    se.add_argument("--json", default=None)
+    se.set_defaults(func=cmd_sim_eval)
+
+    b = bench.add_parser("icl", help="per-step inference latency of the streaming estimator")
+    b.add_argument("--checkpoint", help="default: the shipped low-speed checkpoint")
+    b.add_argument("--steps", type=int, default=3000)
+    b.add_argument("--backend", default="auto", choices=("auto", "torch", "numpy", "onnx"))
+    b.add_argument("--json", default="-")
+    b.set_defaults(func=cmd_bench)
+
+
+def cmd_train(args):
+    from .train import TrainConfig, train
+
+    cfg = TrainConfig.from_file(args.config) if args.config else TrainConfig()
+    if args.steps:
+        cfg.steps = args.steps
+    if args.high_speed:
+        cfg.high_speed = True
+    out = Path(args.out)
+    best, history = train(cfg, out, resume=args.resume)
+    print(json.dumps({"out": str(out), "best": best, "last": history[-1] if history else None}))
+    return 0
+
+
+def cmd_sim_eval(args):
+    from .simeval import sim_eval
+    from .stream import default_checkpoint
+    from .train import load_checkpoint
+
+    model, norm, _ = load_checkpoint(args.checkpoint or default_checkpoint("high" if args.high_speed else "low"))
+    res = sim_eval(model, norm, args.n, args.high_speed, args.effects)
+    text = json.dumps(res, indent=2)
+    print(text)
+    if args.json:
+        Path(args.json).write_text(text + "\n")
+    return 0
+
+
+def cmd_export(args):
+    from .stream import export_onnx
+
+    err = export_onnx(args.checkpoint, args.out)
+    print(json.dumps({"out": args.out, "max_abs_diff_vs_torch": err}))
+    return 0 if err <= 1e-5 else 1
+
+
+def cmd_bench(args):
+    import numpy as np
+
+    from bldc_core.estimator import Sample
+
+    from .stream import IclEstimator, default_checkpoint
+
+    ck = args.checkpoint or default_checkpoint("low")
+    est = IclEstimator(ck, backend=args.backend)
+    rng = np.random.default_rng(0)
+    times = []
+    for k in range(args.steps):
+        th = 0.2 * k
+        s = Sample(k * 0.01, 2 * np.cos(th), 2 * np.sin(th), 0.1 * np.cos(th) + 0.01 * rng.standard_normal(),
+                   0.1 * np.sin(th))
+        t0 = time.perf_counter()
+        est.step(s)
+        times.append(time.perf_counter() - t0)
+    t = np.array(times[100:]) * 1e3
+    out = {"bench": "icl", "backend": est.backend, "checkpoint": str(ck), "steps": len(t), "threads": 1,
+           "median_ms": round(float(np.median(t)), 4), "p99_ms": round(float(np.percentile(t, 99)), 4),
+           "mean_ms": round(float(t.mean()), 4), "bar_median_ms": 0.3, "bar_p99_ms": 1.0}
+    out["pass"] = out["median_ms"] <= 0.3 and out["p99_ms"] <= 1.0
+    text = json.dumps(out, indent=2)
+    print(text)
+    if args.json not in ("-", None):
+        Path(args.json).write_text(text + "\n")
+    return 0
