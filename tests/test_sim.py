@@ -85,7 +85,8 @@ def test_each_effect_is_switchable_and_changes_the_run(group):
           "coulomb_friction": dict(coulomb_nm=0.02), "viscous_friction": dict(viscous_nms=1e-4),
           "cogging": dict(cogging_nm=0.01), "current_offset": dict(current_offset_alpha_a=0.05),
           "current_gain": dict(current_gain_alpha=1.1), "input_delay": dict(input_delay_s=3e-4),
-          "angle_offset": dict(angle_offset_rad=0.2)}[group]
+          "angle_offset": dict(angle_offset_rad=0.2), "voltage_quantisation": dict(voltage_quant_v=0.117),
+          "drive_trip": dict(trip_rate_hz=5.0)}[group]
     ref = _const_ref(150, 1.0)
     base = simulate(NOM, ref, Effects(), seed=3, theta0_rad=0.0)
     fx = effects_from_mapping(on)
@@ -116,6 +117,23 @@ def test_current_offset_and_angle_offset_show_in_the_logs():
     assert (plant.i_dq * np.exp(1j * 7 * plant.theta_m)).real[0] == pytest.approx(-0.05, abs=0.01)
     res = simulate(NOM, ref, Effects(angle_offset_rad=0.3), seed=0, theta0_rad=1.0)
     assert res.log_100hz["theta_e"][0, 0] == pytest.approx(1.3, abs=1e-6)
+
+
+def test_drive_trip_opens_the_phases_and_freezes_the_speed_reading():
+    res = simulate(NOM, _const_ref(200, 3.0), Effects(trip_rate_hz=2.0, trip_duration_s=0.3), seed=4)
+    log = res.log_100hz
+    off = (np.hypot(log["va"], log["vb"])[0] < 1e-9) & (np.hypot(log["ia"], log["ib"])[0] < 1e-9)
+    assert 5 < off.sum() < 250  # some tripped samples, not all
+    k = np.flatnonzero(off)
+    k = k[k > 50]
+    assert np.all(np.abs(np.diff(log["omega"][0, k[:3]])) == 0)  # the drive's reading is frozen...
+    assert np.all(res.omega_true_rad_s[0, k] > 0)  # ...while the shaft coasts
+
+
+def test_voltage_quantisation_of_the_logged_command():
+    res = simulate(NOM, _const_ref(150, 1.0), Effects(voltage_quant_v=0.117), seed=0)
+    vd = res.log_100hz["vd"][0]
+    assert np.allclose((vd / 0.117 - 0.5), np.round(vd / 0.117 - 0.5), atol=1e-6)
 
 
 def test_encoder_quantisation():

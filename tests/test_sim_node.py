@@ -140,6 +140,16 @@ def test_parameters_declared_from_dataclasses_and_bad_ones_named(ctx):
             SimNode(context=ctx, parameter_overrides=[Parameter(bad, value=-1.0)])
 
 
+def test_bldc_sim_node_flags_become_ros_args():
+    from bldc_core.cli import build_parser
+    from bldc_sim_node.bench import node_ros_args
+
+    a = build_parser().parse_args(["sim", "node", "--profile", "none", "--fast", "--param", "motor.rs_ohm=0.3",
+                                   "--effect", "dead_time_v=0.5", "--ros-args", "-p", "seed:=4"])
+    assert node_ros_args(a) == ["--ros-args", "-p", "profile:=none", "-p", "realtime:=false", "-p",
+                                "motor.rs_ohm:=0.3", "-p", "effects.dead_time_v:=0.5", "-p", "seed:=4"]
+
+
 def test_node_process_rejects_negative_inertia(ros_env):
     r = run_node("load.jd_kgm2:=-1e-4", env=ros_env)
     assert r.returncode == 2 and "load.jd_kgm2" in r.stderr and "> 0" in r.stderr

@@ -7,6 +7,13 @@
   <maintainer email="dev@bldc-icl.example.com">bldc-icl developers</maintainer>
   <license>MIT</license>
   <exec_depend>python3-numpy</exec_depend>
+  <!-- only the ROS adapters (msgconv, rosqos, rosparams, estimator_node) need these -->
+  <exec_depend>rclpy</exec_depend>
+  <exec_depend>rcl_interfaces</exec_depend>
+  <exec_depend>builtin_interfaces</exec_depend>
+  <exec_depend>std_msgs</exec_depend>
+  <exec_depend>sensor_msgs</exec_depend>
+  <exec_depend>geometry_msgs</exec_depend>
   <test_depend>python3-pytest</test_depend>
   <export>
     <build_type>ament_python</build_type>

@@ -53,6 +53,7 @@ def describe(cls, name: str, default) -> str:
     doc = field_docs(cls).get(name, "")
     unit = unit_of(name)
     head = (inspect.getdoc(cls) or "").splitlines()[0] if inspect.getdoc(cls) else ""
+    head = "" if head.startswith(cls.__name__ + "(") else head  # dataclass' generated signature
     where = f"[{unit}] " if unit else ""
     parts = [p for p in (doc, f"{where}default {default!r} ({cls.__name__}.{name})", head) if p]
     return ". ".join(parts)

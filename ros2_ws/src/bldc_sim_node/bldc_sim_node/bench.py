@@ -29,7 +29,8 @@ def register(simsub, bench):
     node.add_argument("--fast", action="store_true", help="as fast as possible, publishing /clock")
     node.add_argument("--param", action="append", metavar="SECTION.FIELD=VALUE", help="e.g. motor.rs_ohm=0.3")
     node.add_argument("--effect", action="append", metavar="FIELD=VALUE", help="e.g. dead_time_v=0.5")
-    node.add_argument("ros_args", nargs=argparse.REMAINDER, help="more ROS arguments: --ros-args -p name:=value ...")
+    node.add_argument("--ros-args", dest="ros_args", nargs=argparse.REMAINDER, metavar="ARG",
+                      help="the rest are ROS arguments, e.g. --ros-args -p name:=value ...")
     node.set_defaults(func=cmd_node)
 
     b = bench.add_parser("sim-node", help="sim node -> subscriber in another process: loss, lateness, CPU")
@@ -58,8 +59,6 @@ def node_ros_args(args) -> list[str]:
     p += [x for k, v in parse_assignments(args.param).items() for x in ("-p", f"{k}:={v}")]
     p += [x for k, v in parse_assignments(args.effect, "effect").items() for x in ("-p", f"effects.{k}:={v}")]
     extra = list(args.ros_args or [])
-    if extra and extra[0] == "--ros-args":
-        extra = extra[1:]
     return ["--ros-args", *p, *extra] if (p or extra) else []
 
 

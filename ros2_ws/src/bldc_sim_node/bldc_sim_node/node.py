@@ -113,8 +113,8 @@ class SimNode(Node):
                 self.done = True
                 self.t_cpu[2:] = time.monotonic(), time.process_time()
                 return
-            k = self.stream.k - 1
-            t_ns = self.t0_ns + (k + self.pacer.skipped) * self.ts_ns
+            k = self.stream.k - 1 + (self.pacer.skipped if self.wall else 0)  # wall stamps skip a dropped stretch
+            t_ns = self.t0_ns + k * self.ts_ns
             if self.clock_pub is not None:
                 self.clock_pub.publish(clock_msg(t_ns))
             self.msg = msgconv.values_to_msg(t_ns, row[1:], self.frame_id, self.msg)

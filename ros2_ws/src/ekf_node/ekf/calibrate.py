@@ -51,7 +51,7 @@ def _didt(i, t):
 
 # --- electrical identification ------------------------------------------------------------------------
 
-def identify_electrical(recs, pole_pairs: int = 7, use_didt: bool = True, loss: str = "linear",
+def identify_electrical(recs, pole_pairs: int = 7, use_didt: bool = False, loss: str = "linear",
                         f_scale_v: float = 0.3) -> dict:
     """Rs, Ls, psi by least squares on the voltage equation over one or more recordings."""
     from scipy.optimize import least_squares
@@ -148,9 +148,12 @@ def _samples(rec):
     return [Sample(*x) for x in zip(*(np.asarray(rec[c], float).tolist() for c in ("t", "va", "vb", "ia", "ib")))]
 
 
-def run_rpm(cfg: EKFConfig, samples) -> tuple[np.ndarray, int]:
-    """Run a fresh filter over prepared samples; estimate in rpm and the number of divergence resets."""
+def run_rpm(cfg: EKFConfig, samples, acquire: bool = True) -> tuple[np.ndarray, int]:
+    """Run a fresh filter over prepared samples; estimate in rpm and the number of divergence resets.
+    acquire=False starts from the configured state without the back-EMF acquisition."""
     ekf = EKF(cfg)
+    if not acquire:
+        ekf.reset(cfg.omega0_rad_s, cfg.theta0_rad)
     out = np.empty(len(samples))
     for k, s in enumerate(samples):
         out[k] = ekf.step(s).omega_rad_s
@@ -175,10 +178,16 @@ RESTART_SETTLE = 100  # samples allowed for re-acquisition (1 s), not scored
 RESTART_SCORED = 200  # samples scored after that (2 s)
 
 
-def tuning_objective(cfg: EKFConfig, rec, samples=None, restarts=RESTARTS, restart_weight: float = 0.5) -> dict:
-    """RMSE over the paper's window, plus `restart_weight` x the mean RMSE of a filter restarted (at
-    rest) at each index in `restarts`, scored from RESTART_SETTLE to RESTART_SETTLE + RESTART_SCORED
-    samples after the restart: the tuned noise must re-acquire a spinning motor, not only track it."""
+RESET_PENALTY_RPM = 5.0  # objective cost of one divergence reset
+
+
+def tuning_objective(cfg: EKFConfig, rec, samples=None, restarts=RESTARTS, restart_weight: float = 0.5,
+                     reset_penalty: float = RESET_PENALTY_RPM) -> dict:
+    """RMSE over the paper's window, plus `restart_weight` x the mean RMSE of a filter restarted at
+    each index in `restarts` -- at rest and without the back-EMF acquisition, so the EKF must pull in
+    a spinning motor by itself (what a fast start-up demands) -- scored from RESTART_SETTLE to
+    RESTART_SETTLE + RESTART_SCORED samples after the restart, plus `reset_penalty` per divergence
+    reset (the filter should track without its safety net)."""
     samples = samples if samples is not None else _samples(rec)
     w = np.asarray(rec["omega"], float)
     est, resets = run_rpm(cfg, samples)
@@ -187,12 +196,13 @@ def tuning_objective(cfg: EKFConfig, rec, samples=None, restarts=RESTARTS, resta
     rs = []
     n = RESTART_SETTLE + RESTART_SCORED
     for k0 in restarts:
-        seg, _ = run_rpm(cfg, samples[k0:k0 + n])
+        seg, r = run_rpm(cfg, samples[k0:k0 + n], acquire=False)
+        resets += r
         e = seg[RESTART_SETTLE:] - w[k0 + RESTART_SETTLE:k0 + n]
         rs.append(float(np.sqrt(np.mean(e ** 2))) if e.size and np.all(np.isfinite(e)) else 1e4)
     rest = float(np.mean(rs)) if rs else 0.0
-    return {"objective": main + restart_weight * rest, "rmse_rpm": main, "restart_rmse_rpm": rest,
-            "resets": resets}
+    return {"objective": main + restart_weight * rest + reset_penalty * resets, "rmse_rpm": main,
+            "restart_rmse_rpm": rest, "resets": resets}
 
 
 def tune(base: EKFConfig, rec, n_trials: int = 200, seed: int = 0, space: dict | None = None,

@@ -3,13 +3,15 @@
 Warm-up: the window starts as the zero history the model was trained with (motor at rest); the
 first `context - 1` estimates are marked `valid=False`. A sample with NaN/inf or out-of-range values
 is rejected (not entered into the window) and the last good estimate is returned with valid=False.
-Backends: `numpy` (a hand-written forward pass of the same model, fastest for one window), `onnx`
-(onnxruntime) and `torch`; `auto` picks numpy.
+Backends: `onnx` (onnxruntime; fastest for one window, see `bldc bench icl`), `numpy` (a
+hand-written forward pass of the same model, no extra dependency) and `torch`; `auto` picks onnx
+when onnxruntime is installed, else numpy.
 """
 
 from __future__ import annotations
 
 import math
+import os
 from pathlib import Path
 
 import numpy as np
@@ -96,7 +98,13 @@ class IclEstimator:
         self.checkpoint = path
         self.name = name or ("icl_high" if self.meta["train_config"].get("high_speed") else "icl")
         self.context = self.model.cfg.context
-        self.backend = "numpy" if backend == "auto" else backend
+        if backend == "auto":
+            try:
+                import onnxruntime  # noqa: F401 - fastest for one window (bldc bench icl)
+                backend = "onnx"
+            except ImportError:
+                backend = "numpy"
+        self.backend = backend
         if self.backend == "numpy":
             self._fwd = NumpyForward(self.model.state_dict(), self.model.cfg)
         elif self.backend == "torch":
@@ -141,19 +149,38 @@ class IclEstimator:
         return Estimate(s.t_s, y * RAD_S_PER_RPM, name=self.name, valid=self._n >= self.context)
 
 
+def onnx_path_for(checkpoint) -> Path:
+    """The ONNX twin of a checkpoint, named by the checkpoint's hash so a stale export is never used:
+    beside the checkpoint (shipped ones come with theirs) or else in ~/.cache/bldc-icl."""
+    import hashlib
+
+    path = Path(checkpoint)
+    digest = hashlib.sha256(path.read_bytes()).hexdigest()[:12]
+    name = f"{path.stem}-{digest}.onnx"
+    beside = path.with_name(name)
+    if beside.exists() or os.access(path.parent, os.W_OK):
+        return beside
+    return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "bldc-icl" / name
+
+
 def _onnx_forward(path, model):
     import onnxruntime as ort
 
-    onnx_path = Path(path).with_suffix(".onnx")
+    onnx_path = onnx_path_for(path)
     if not onnx_path.exists():
-        export_onnx(path, onnx_path)
+        onnx_path.parent.mkdir(parents=True, exist_ok=True)
+        err = export_onnx(path, onnx_path)
+        if err > 1e-5:
+            raise RuntimeError(f"ONNX export of {path} differs from torch by {err:.2e} (> 1e-5)")
     opts = ort.SessionOptions()
     opts.intra_op_num_threads = 1
     opts.inter_op_num_threads = 1
+    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     sess = ort.InferenceSession(str(onnx_path), opts, providers=["CPUExecutionProvider"])
+    run = sess.run
 
     def fwd(x):
-        return sess.run(None, {"x": x[None].astype(np.float32)})[0][0]
+        return run(None, {"x": x[None]})[0][0]
     return fwd
 
 

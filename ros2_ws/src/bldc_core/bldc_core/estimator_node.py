@@ -1,0 +1,97 @@
+"""The one ROS adapter every estimator node uses (the only bldc_core module that imports rclpy, and
+only nodes import it): subscribe to the 1 kHz samples, decimate to 100 Hz the way the lab's
+recordings were sampled (every `decimation`-th sample), step a pure `Estimator`, publish the estimate.
+
+An estimate that is not valid (warm-up, rejected input) is published with NaN speed and covariance
+-1 (see msgconv.estimate_to_msg) only if `publish_invalid` is set; by default it is not published.
+"""
+
+from __future__ import annotations
+
+import sys
+from typing import Callable
+
+import rclpy
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+
+from . import msgconv, rosparams, rosqos, topics
+
+COMMON_OPTIONS = {
+    "samples_topic": (topics.SAMPLES, "input: 1 kHz drive samples (sensor_msgs/JointState)"),
+    "estimate_topic": ("", "output topic; empty = /bldc/estimate/<estimator name>"),
+    "decimation": (10, "use every n-th input sample (1 kHz / 10 = the estimators' 100 Hz)"),
+    "publish_invalid": (False, "also publish warm-up / rejected-input estimates (NaN speed, covariance -1)"),
+    "qos": ("reliable", "sample QoS, must match the publisher: reliable | sensor_data | best_effort_deep"),
+}
+
+
+class EstimatorNode(Node):
+    def __init__(self, node_name: str, make: Callable[[Node], object], options: dict, **kwargs):
+        super().__init__(node_name, **kwargs)
+        for name, (default, text) in {**COMMON_OPTIONS, **options}.items():
+            rosparams.declare(self, name, default, text)
+        self.opt = {k: self.get_parameter(k).value for k in {**COMMON_OPTIONS, **options}}
+        self.estimator = make(self)
+        self.decimation = max(1, int(self.opt["decimation"]))
+        from geometry_msgs.msg import TwistWithCovarianceStamped
+        from sensor_msgs.msg import JointState
+
+        out = self.opt["estimate_topic"] or topics.estimate_topic(self.estimator.name)
+        self.pub = self.create_publisher(TwistWithCovarianceStamped, out, rosqos.qos("estimate"))
+        self.create_subscription(JointState, self.opt["samples_topic"], self._on_sample, rosqos.samples_qos(self.opt["qos"]))
+        self.count = 0
+        self.published = 0
+        self.bad_messages = 0
+        self.get_logger().info(f"{self.estimator.name}: {self.opt['samples_topic']} -> {out}, "
+                               f"every {self.decimation}th sample")
+
+    def _on_sample(self, msg):
+        self.count += 1
+        if (self.count - 1) % self.decimation:
+            return
+        try:
+            drive = msgconv.msg_to_sample(msg)
+        except ValueError as exc:
+            self.bad_messages += 1
+            if self.bad_messages <= 5:
+                self.get_logger().warning(f"bad sample message: {exc}")
+            return
+        est = self.estimator.step(drive.sample)
+        if est.valid or self.opt["publish_invalid"]:
+            self.pub.publish(msgconv.estimate_to_msg(est, stamp=msg.header.stamp))
+            self.published += 1
+
+
+def make_executor(context=None):
+    """EventsExecutor (half the CPU of SingleThreadedExecutor at 1 kHz) where rclpy has it."""
+    try:
+        from rclpy.experimental import EventsExecutor
+        return EventsExecutor(context=context)
+    except ImportError:  # rclpy before Jazzy
+        from rclpy.executors import SingleThreadedExecutor
+        return SingleThreadedExecutor(context=context)
+
+
+def run(node_factory, args=None, prog="node") -> int:
+    """rclpy.init, build, spin until Ctrl-C / shutdown, clean up; a bad parameter exits 2 with its message."""
+    from rclpy.exceptions import ParameterException
+
+    rclpy.init(args=args)
+    try:
+        node = node_factory()
+    except (ValueError, FileNotFoundError, ParameterException) as exc:
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        rclpy.try_shutdown()
+        return 2
+    executor = make_executor()
+    executor.add_node(node)
+    try:
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return 0

@@ -1,0 +1,111 @@
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from bldc_core.estimator import Sample, make_estimator, run_estimator
+from bldc_core.recording import read_csv
+from icl.features import Normalisation, window_features
+from icl.infer import rollout
+from icl.model import ModelConfig, SpeedTransformer
+from icl.stream import IclEstimator, NumpyForward, default_checkpoint, export_onnx
+from icl.train import TrainConfig, load_checkpoint, save_checkpoint, train
+
+
+def test_reference_configuration_is_the_papers():
+    cfg = ModelConfig()
+    assert (cfg.n_layer, cfg.n_head, cfg.d_model, cfg.d_mlp, cfg.context, cfg.n_in) == (8, 4, 16, 64, 10, 5)
+    m = SpeedTransformer(cfg)
+    assert 24_000 <= m.n_params() <= 26_000
+    # blocks carry no biases
+    assert not [n for n, _ in m.named_parameters() if n.startswith("blocks") and n.endswith("bias")]
+    small = SpeedTransformer(ModelConfig(n_layer=2, d_model=8, n_head=2, d_mlp=16))
+    assert small.n_params() < m.n_params() / 5
+
+
+def test_model_is_causal_last_token_output():
+    m = SpeedTransformer(ModelConfig()).eval()
+    x = torch.randn(3, 10, 5)
+    y = m(x)
+    x2 = x.clone()
+    x2[:, :5] += 1.0  # earlier tokens matter...
+    assert not torch.allclose(m(x2), y)
+    assert m(x[:, :7]).shape == (3, 1)  # ...and shorter windows are accepted
+
+
+def test_features_do_not_depend_on_the_rotor_angle():
+    rng = np.random.default_rng(0)
+    ia, ib, va, vb = rng.normal(size=(4, 10))
+    fb = rng.normal(size=10) * 100
+    norm = Normalisation()
+    f0 = window_features(ia, ib, va, vb, fb, norm)
+    rot = np.exp(1j * 1.234)
+    i2, v2 = (ia + 1j * ib) * rot, (va + 1j * vb) * rot
+    f1 = window_features(i2.real, i2.imag, v2.real, v2.imag, fb, norm)
+    assert np.allclose(f0, f1, atol=1e-6)
+    assert np.allclose(f0[:, 4], fb / norm.omega_scale_rpm)
+
+
+@pytest.fixture(scope="module")
+def shipped():
+    return default_checkpoint("low")
+
+
+def test_numpy_forward_matches_torch(shipped):
+    model, norm, _ = load_checkpoint(shipped)
+    x = np.random.default_rng(1).normal(size=(64, 10, 5))
+    with torch.inference_mode():
+        ref = model(torch.from_numpy(x.astype(np.float32))).numpy()
+    assert np.abs(NumpyForward(model.state_dict(), model.cfg)(x) - ref).max() < 1e-5
+
+
+def test_onnx_matches_torch(shipped, tmp_path):
+    assert export_onnx(shipped, tmp_path / "m.onnx") <= 1e-5
+
+
+def test_stream_equals_batch_rollout_and_handles_bad_input(shipped, validation_file):
+    rec = read_csv(validation_file).slice(0, 300)
+    est = IclEstimator(shipped)
+    out = run_estimator(est, rec)
+    model, norm, _ = load_checkpoint(shipped)
+    batch = rollout(model, *(rec[s][None] for s in ("ia", "ib", "va", "vb")), norm)[0]
+    assert np.abs(out - batch).max() < 1e-2
+    est.reset()
+    flags = [est.step(Sample(k * 0.01, 0.1, 0.0, 0.01, 0.0)).valid for k in range(12)]
+    assert flags[:9] == [False] * 9 and all(flags[9:])
+    last = est.step(Sample(0.12, 1.0, 0.0, 0.1, 0.0))
+    for bad in (Sample(0.13, math.nan, 0, 0, 0), Sample(0.14, 0, 0, math.inf, 0), Sample(0.15, 1e6, 0, 0, 0)):
+        e = est.step(bad)
+        assert not e.valid and math.isfinite(e.omega_rad_s) and e.omega_rad_s == pytest.approx(last.omega_rad_s)
+    assert est.rejected == 3
+
+
+def test_registry_builds_both_estimators():
+    assert make_estimator("icl").name == "icl"
+    with pytest.raises(ValueError, match="unknown estimator"):
+        make_estimator("kalman")
+
+
+def test_shipped_checkpoint_beats_the_paper_on_real_files(shipped, real_files):
+    est = IclEstimator(shipped)
+    for f in real_files:
+        rec = read_csv(f)
+        rmse = np.sqrt(np.mean((run_estimator(est, rec)[:2000] - rec["omega"][:2000]) ** 2))
+        meta = np.sqrt(np.mean((rec["omega_meta"][:2000] - rec["omega"][:2000]) ** 2))
+        assert rmse < meta, f"{f.name}: icl {rmse:.1f} rpm vs recorded transformer {meta:.1f} rpm"
+
+
+def test_training_runs_resumes_and_saves_plain_dicts(tmp_path):
+    cfg = TrainConfig(n_train=8, n_val=4, duration_s=1.0, steps=30, batch=16, eval_every=15, warmup=5,
+                      rollout_from=15, rollout_every=10, rollout_trajectories=4, effects="none",
+                      model=ModelConfig(n_layer=2, d_model=8, n_head=2, d_mlp=16).to_dict())
+    out = tmp_path / "ck.pt"
+    best, hist = train(cfg, out, log=lambda *a, **k: None)
+    assert out.exists() and (tmp_path / "ck.last.pt").exists() and len(hist) == 2
+    ck = torch.load(out, weights_only=False)
+    assert {"state_dict", "model_config", "normalisation", "data_seed", "code_version", "train_config"} <= set(ck)
+    assert isinstance(ck["normalisation"], dict) and isinstance(ck["model_config"], dict)
+    cfg.steps = 45
+    _, hist2 = train(cfg, tmp_path / "ck2.pt", resume=tmp_path / "ck.last.pt", log=lambda *a, **k: None)
+    assert hist2[-1]["step"] == 45 and hist2[0]["step"] == 15
