@@ -10,10 +10,12 @@
      check (recorded voltage -> simulated currents) with the filter's own discretisation.
    * mechanical (J, B, Coulomb): least squares on the integrated torque balance
      J (w[k+N] - w[k]) = sum(kt iq - B w - Tc sgn w) T over windows of N samples.
-2. Noise tuning (`tune`): Optuna TPE over log10 of q_id, q_iq, q_omega, q_theta, r and the P0
-   diagonal, minimising the speed RMSE (first 2000 samples, the paper's score) on the validation
-   recording only; every trial also restarts the filter at a few points inside the run (filter at
-   rest, motor spinning), so the tuned noise must re-acquire the speed, not only track it.
+2. Noise tuning (`tune`): Optuna TPE over log10 of q_id, q_iq, q_omega, q_theta and the P0
+   diagonal (R fixed: only the ratios matter), minimising the speed RMSE (first 2000 samples, the
+   paper's score) on the validation recording -- the only real run allowed to steer choices -- plus
+   (a) fresh filters started at 18 points inside that run (motor spinning: acquire and hold lock),
+   (b) a penalty per divergence reset, and (c) simulated runs of the *identified* motor with
+   lab-like start-ups from rest (`simulated_experiments`), the transient the validation run lacks.
 """
 
 from __future__ import annotations
@@ -183,11 +185,10 @@ RESET_PENALTY_RPM = 5.0  # objective cost of one divergence reset
 
 def tuning_objective(cfg: EKFConfig, rec, samples=None, restarts=RESTARTS, restart_weight: float = 0.5,
                      reset_penalty: float = RESET_PENALTY_RPM) -> dict:
-    """RMSE over the paper's window, plus `restart_weight` x the mean RMSE of a filter restarted at
-    each index in `restarts` -- at rest and without the back-EMF acquisition, so the EKF must pull in
-    a spinning motor by itself (what a fast start-up demands) -- scored from RESTART_SETTLE to
-    RESTART_SETTLE + RESTART_SCORED samples after the restart, plus `reset_penalty` per divergence
-    reset (the filter should track without its safety net)."""
+    """RMSE over the paper's window, plus `restart_weight` x the mean RMSE of a fresh filter started
+    at each index in `restarts` (a spinning motor: it must acquire and then hold the lock), scored
+    from RESTART_SETTLE to RESTART_SETTLE + RESTART_SCORED samples after the start, plus
+    `reset_penalty` per divergence reset (the filter should track without its safety net)."""
     samples = samples if samples is not None else _samples(rec)
     w = np.asarray(rec["omega"], float)
     est, resets = run_rpm(cfg, samples)
@@ -195,8 +196,8 @@ def tuning_objective(cfg: EKFConfig, rec, samples=None, restarts=RESTARTS, resta
     main = float(np.sqrt(np.mean(e ** 2))) if np.all(np.isfinite(e)) else 1e4
     rs = []
     n = RESTART_SETTLE + RESTART_SCORED
-    for k0 in restarts:
-        seg, r = run_rpm(cfg, samples[k0:k0 + n], acquire=False)
+    for k0 in (k for k in restarts if k + n <= len(samples)):
+        seg, r = run_rpm(cfg, samples[k0:k0 + n])
         resets += r
         e = seg[RESTART_SETTLE:] - w[k0 + RESTART_SETTLE:k0 + n]
         rs.append(float(np.sqrt(np.mean(e ** 2))) if e.size and np.all(np.isfinite(e)) else 1e4)
@@ -205,13 +206,38 @@ def tuning_objective(cfg: EKFConfig, rec, samples=None, restarts=RESTARTS, resta
             "restart_rmse_rpm": rest, "resets": resets}
 
 
+def simulated_experiments(params: dict, n: int = 2, duration_s: float = 20.0, seed: int = 0,
+                          voltage_noise_v: float = 0.37, current_noise_a: float = 0.01) -> list:
+    """Closed-loop runs of the *identified* motor in bldc_sim, shaped like the lab's runs (at rest,
+    then random steps 50-400 rpm held 3-5 s, 3 rpm encoder), with the logged-voltage jitter measured
+    by the calibration. They add what the one validation run lacks -- fast start-ups from rest -- to
+    the tuning set without looking at any test file."""
+    try:
+        from bldc_sim import Effects, simulate
+        from bldc_sim.profiles import random_steps
+    except ModuleNotFoundError as exc:
+        raise ValueError("simulated tuning experiments need the bldc_sim package (bldc_sim_node)") from exc
+    from bldc_core.params import params_from_mapping
+
+    p = params_from_mapping({"motor.rs_ohm": params["rs_ohm"], "motor.ls_h": params["ls_h"],
+                             "motor.psi_wb": params["psi_wb"]})
+    ref = random_steps(n, np.random.default_rng(seed), duration_s=duration_s)
+    fx = Effects(coulomb_nm=float(params.get("coulomb_nm", 0.0)), voltage_noise_v=voltage_noise_v,
+                 current_noise_a=current_noise_a)
+    res = simulate(p, ref, fx, seed=seed)
+    return [res.recording(k, name=f"sim_tuning_{k}") for k in range(n)]
+
+
 def tune(base: EKFConfig, rec, n_trials: int = 200, seed: int = 0, space: dict | None = None,
-         timeout_s: float | None = None, restart_weight: float = 0.5, log=None) -> dict:
-    """Optuna TPE over log10 of the noise fields in `space` on one recording (the validation run)."""
+         timeout_s: float | None = None, restart_weight: float = 0.5, restarts=RESTARTS, sims=(),
+         sim_weight: float = 0.5, log=None) -> dict:
+    """Optuna TPE over log10 of the noise fields in `space` on the validation run `rec` (objective
+    `tuning_objective`), plus `sim_weight` x the mean RMSE on the simulated experiments `sims`."""
     import optuna
 
     space = dict(space or TUNE_SPACE)
     samples = _samples(rec)
+    sims = [(r, _samples(r)) for r in sims]
     base = replace(base, r_a2=FIXED_R_A2)
     optuna.logging.set_verbosity(optuna.logging.WARNING)
 
@@ -220,7 +246,18 @@ def tune(base: EKFConfig, rec, n_trials: int = 200, seed: int = 0, space: dict |
 
     def objective(trial):
         params = {k: trial.suggest_float(k, lo, hi) for k, (lo, hi) in space.items()}
-        res = tuning_objective(cfg_of(params), rec, samples, restart_weight=restart_weight)
+        cfg = cfg_of(params)
+        res = tuning_objective(cfg, rec, samples, restarts=restarts, restart_weight=restart_weight)
+        if sims:
+            sim_rmse, sim_resets = [], 0
+            for r, ss in sims:
+                est, n_res = run_rpm(cfg, ss)
+                e = est[:PAPER_WINDOW] - np.asarray(r["omega"], float)[:PAPER_WINDOW]
+                sim_rmse.append(float(np.sqrt(np.mean(e ** 2))) if np.all(np.isfinite(e)) else 1e4)
+                sim_resets += n_res
+            res["sim_rmse_rpm"] = float(np.mean(sim_rmse))
+            res["sim_resets"] = sim_resets
+            res["objective"] += sim_weight * res["sim_rmse_rpm"] + RESET_PENALTY_RPM * sim_resets
         for k, v in res.items():
             trial.set_user_attr(k, v)
         return res["objective"]

@@ -32,6 +32,9 @@ def register(sub, bench):
     tu.add_argument("--seed", type=int, default=0)
     tu.add_argument("--timeout", type=float, default=None, help="stop after this many seconds")
     tu.add_argument("--restart-weight", type=float, default=0.5, help="weight of the re-acquisition term")
+    tu.add_argument("--sims", type=int, default=2,
+                    help="simulated runs of the identified motor (lab-like start-ups) added to the objective; 0 = none")
+    tu.add_argument("--sim-weight", type=float, default=0.5, help="weight of the simulated runs' mean RMSE")
     tu.add_argument("--out", help="write the tuned EKF config JSON here")
     tu.add_argument("--allow-test-files", action="store_true")
     tu.set_defaults(func=cmd_tune)
@@ -133,24 +136,28 @@ def cmd_calibrate(args):
 def cmd_tune(args):
     from bldc_core.recording import read_csv
 
-    from .calibrate import tune
+    from .calibrate import simulated_experiments, tune
     from .filter import load_config, save_config
 
     _guard_validation([args.recording], args.allow_test_files)
     base = load_config(args.config)
+    base_meta = {}
+    if args.config:
+        base_meta = {k: v for k, v in json.loads(Path(args.config).read_text()).get("meta", {}).items()
+                     if k != "tuning"}
     rec = read_csv(args.recording)
+    calib = base_meta.get("calibration", {})
+    sim_params = {"rs_ohm": base.rs_ohm, "ls_h": base.ls_h, "psi_wb": base.psi_wb,
+                  "coulomb_nm": calib.get("coulomb_nm", 0.0)}
+    sims = simulated_experiments(sim_params, n=args.sims, seed=args.seed) if args.sims > 0 else []
     res = tune(base, rec, n_trials=args.trials, seed=args.seed, timeout_s=args.timeout,
-               restart_weight=args.restart_weight,
+               restart_weight=args.restart_weight, sims=sims, sim_weight=args.sim_weight,
                log=lambda m: print(m, file=sys.stderr) if sys.stderr.isatty() else None)
     meta = {"tuning": {"recording": str(args.recording), "sampler": "optuna TPE", "trials": res["n_trials"],
-                       "seed": args.seed, "restart_weight": args.restart_weight, "wall_s": res["wall_s"],
-                       "best": res["best"], "best_log10": res["best_log10"]}}
-    if args.config:
-        try:
-            meta.update({k: v for k, v in json.loads(Path(args.config).read_text()).get("meta", {}).items()
-                         if k != "tuning"})
-        except (OSError, ValueError):
-            pass
+                       "seed": args.seed, "restart_weight": args.restart_weight,
+                       "simulated_runs": {"n": len(sims), "weight": args.sim_weight, "motor": sim_params},
+                       "wall_s": res["wall_s"], "best": res["best"], "best_log10": res["best_log10"]}}
+    meta.update(base_meta)
     if args.out:
         save_config(res["config"], args.out, meta=meta)
     _emit({"out": args.out, **meta["tuning"]})

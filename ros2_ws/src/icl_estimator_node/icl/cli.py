@@ -31,6 +31,13 @@ def register(sub, bench):
     se.add_argument("--json", default=None)
     se.set_defaults(func=cmd_sim_eval)
 
+    tf = icsub.add_parser("tune-filter", help="choose the output low-pass time constant on the validation recording")
+    tf.add_argument("checkpoint", help="checkpoint to update in place")
+    tf.add_argument("--on", nargs="+", default=["../shared/real/inertia13_exp07_lowspeed.csv"],
+                    help="recordings to tune on (the paper's validation disk only)")
+    tf.add_argument("--grid-ms", default="0,10,20,30,40,50,60,80,100,120,150,200")
+    tf.set_defaults(func=cmd_tune_filter)
+
     b = bench.add_parser("icl", help="per-step inference latency of the streaming estimator")
     b.add_argument("--checkpoint", help="default: the shipped low-speed checkpoint")
     b.add_argument("--steps", type=int, default=3000)
@@ -64,6 +71,39 @@ def cmd_sim_eval(args):
     print(text)
     if args.json:
         Path(args.json).write_text(text + "\n")
+    return 0
+
+
+def cmd_tune_filter(args):
+    import numpy as np
+    import torch
+    from scipy.signal import lfilter
+
+    from bldc_core.estimator import run_estimator
+    from bldc_core.metrics import score
+    from bldc_core.recording import load_recording
+    from bldc_core.units import TS_ESTIMATOR_S
+
+    from .stream import IclEstimator
+
+    est = IclEstimator(args.checkpoint, output_tau_s=0.0)
+    recs = [load_recording(p) for p in args.on]
+    raws = [run_estimator(est, r) for r in recs]
+    grid = [float(x) / 1000 for x in args.grid_ms.split(",")]
+    table = {}
+    for tau in grid:
+        a = TS_ESTIMATOR_S / (TS_ESTIMATOR_S + tau)
+        table[tau] = float(np.mean([score(lfilter([a], [1, a - 1], raw), r["omega"])["rmse_rpm"]
+                                    for raw, r in zip(raws, recs)]))
+    best = min(table, key=table.get)
+    ck = torch.load(args.checkpoint, map_location="cpu", weights_only=False)
+    ck["output_tau_s"] = best
+    ck["output_tau_tuning"] = {"on": [Path(p).name for p in args.on], "rmse_rpm_by_tau_s": table}
+    tmp = Path(str(args.checkpoint) + ".part")
+    torch.save(ck, tmp)
+    tmp.replace(args.checkpoint)
+    print(json.dumps({"checkpoint": str(args.checkpoint), "output_tau_s": best,
+                      "rmse_rpm_by_tau_ms": {round(k * 1000): round(v, 2) for k, v in table.items()}}))
     return 0
 
 

@@ -47,12 +47,20 @@ class CausalSelfAttention(nn.Module):
         self.n_head = cfg.n_head
         self.qkv = nn.Linear(cfg.d_model, 3 * cfg.d_model, bias=False)
         self.proj = nn.Linear(cfg.d_model, cfg.d_model, bias=False)
+        self.register_buffer("mask", torch.triu(torch.full((cfg.context, cfg.context), float("-inf")), 1),
+                             persistent=False)
+        self.fused = True  # fused kernel for training; the explicit form exports to a leaner ONNX graph
 
     def forward(self, x):
         b, t, d = x.shape
+        hd = d // self.n_head
         q, k, v = self.qkv(x).split(d, dim=2)
-        q, k, v = (z.view(b, t, self.n_head, d // self.n_head).transpose(1, 2) for z in (q, k, v))
-        y = F.scaled_dot_product_attention(q, k, v, is_causal=True)
+        q, k, v = (z.view(b, t, self.n_head, hd).transpose(1, 2) for z in (q, k, v))
+        if self.fused:
+            y = F.scaled_dot_product_attention(q, k, v, is_causal=True)
+        else:
+            att = (q @ k.transpose(-2, -1)) * (1.0 / math.sqrt(hd)) + self.mask[:t, :t]
+            y = torch.softmax(att, dim=-1) @ v
         return self.proj(y.transpose(1, 2).reshape(b, t, d))
 
 

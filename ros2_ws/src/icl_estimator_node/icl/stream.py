@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from bldc_core.estimator import Estimate, Sample
-from bldc_core.units import RAD_S_PER_RPM
+from bldc_core.units import RAD_S_PER_RPM, TS_ESTIMATOR_S
 
 from .features import output_rpm, window_features
 
@@ -90,11 +90,20 @@ class NumpyForward:
 
 
 class IclEstimator:
-    def __init__(self, checkpoint=None, backend: str = "auto", name: str | None = None):
+    """Streaming estimator. The published estimate passes a first-order low-pass of time constant
+    `output_tau_s` (stored in the checkpoint, tuned on the validation recording by `bldc icl
+    tune-filter`; 0 = raw); the model's fed-back 5th input is always its raw output, as in training."""
+
+    def __init__(self, checkpoint=None, backend: str = "auto", name: str | None = None,
+                 output_tau_s: float | None = None):
         from .train import load_checkpoint
 
         path = Path(checkpoint) if checkpoint else default_checkpoint("low")
         self.model, self.norm, self.meta = load_checkpoint(path)
+        self.output_tau_s = float(self.meta.get("output_tau_s", 0.0) if output_tau_s is None else output_tau_s)
+        if self.output_tau_s < 0:
+            raise ValueError(f"output_tau_s must be >= 0 s, got {self.output_tau_s}")
+        self._alpha = TS_ESTIMATOR_S / (TS_ESTIMATOR_S + self.output_tau_s)
         self.checkpoint = path
         self.name = name or ("icl_high" if self.meta["train_config"].get("high_speed") else "icl")
         self.context = self.model.cfg.context
@@ -125,7 +134,8 @@ class IclEstimator:
         self._sig = np.zeros((4, c))  # ia, ib, va, vb of the last c steps
         self._fb = np.zeros(c)        # estimate of the step before each of them (rpm)
         self._n = 0
-        self._last_rpm = 0.0
+        self._last_rpm = 0.0  # raw model output (fed back)
+        self._out_rpm = 0.0   # published, low-passed
         self.rejected = 0
 
     def step(self, s: Sample) -> Estimate:
@@ -133,7 +143,7 @@ class IclEstimator:
         if not s.is_finite() or abs(s.ia) > I_LIMIT_A or abs(s.ib) > I_LIMIT_A or abs(s.va) > V_LIMIT_V \
                 or abs(s.vb) > V_LIMIT_V:
             self.rejected += 1
-            return Estimate(s.t_s if math.isfinite(s.t_s) else float("nan"), self._last_rpm * RAD_S_PER_RPM,
+            return Estimate(s.t_s if math.isfinite(s.t_s) else float("nan"), self._out_rpm * RAD_S_PER_RPM,
                             name=self.name, valid=False)
         self._sig[:, :-1] = self._sig[:, 1:]
         self._sig[:, -1] = vals
@@ -143,10 +153,11 @@ class IclEstimator:
         y = float(output_rpm(np.asarray(self._fwd(x)).ravel()[0], self.norm))
         if not math.isfinite(y):  # cannot happen with finite inputs; never let a NaN out regardless
             self.rejected += 1
-            return Estimate(s.t_s, self._last_rpm * RAD_S_PER_RPM, name=self.name, valid=False)
+            return Estimate(s.t_s, self._out_rpm * RAD_S_PER_RPM, name=self.name, valid=False)
         self._last_rpm = y
+        self._out_rpm += self._alpha * (y - self._out_rpm)
         self._n += 1
-        return Estimate(s.t_s, y * RAD_S_PER_RPM, name=self.name, valid=self._n >= self.context)
+        return Estimate(s.t_s, self._out_rpm * RAD_S_PER_RPM, name=self.name, valid=self._n >= self.context)
 
 
 def onnx_path_for(checkpoint) -> Path:
@@ -194,12 +205,15 @@ def export_onnx(checkpoint, out) -> float:
     model, _, _ = load_checkpoint(checkpoint)
     c, n_in = model.cfg.context, model.cfg.n_in
     x = torch.randn(64, c, n_in)
-    torch.onnx.export(model, (x[:1],), str(out), input_names=["x"], output_names=["y"],
-                      dynamic_axes={"x": {0: "batch"}, "y": {0: "batch"}}, opset_version=17, dynamo=False)
+    for blk in model.blocks:
+        blk.attn.fused = False  # explicit attention: a third fewer ONNX nodes, same numbers
+    # static shape (one window): ORT folds the shape arithmetic away, ~40 % faster per call
+    torch.onnx.export(model, (x[:1],), str(out), input_names=["x"], output_names=["y"], opset_version=17,
+                      dynamo=False)
     sess = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"])
     with torch.inference_mode():
         ref = model(x).numpy()
-    got = sess.run(None, {"x": x.numpy()})[0]
+    got = np.concatenate([sess.run(None, {"x": x[i:i + 1].numpy()})[0] for i in range(len(x))])
     return float(np.max(np.abs(got - ref)))
 
 
