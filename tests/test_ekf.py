@@ -4,6 +4,7 @@ the CLI bench, the node, and the real validation run against the authors' EKF.""
 import dataclasses
 import json
 import math
+import time
 
 import numpy as np
 import pytest
@@ -16,7 +17,8 @@ from bldc_core.units import RAD_S_PER_RPM, RPM_PER_RAD_S
 
 ekf_filter = pytest.importorskip("ekf.filter")
 from ekf import calibrate  # noqa: E402
-from ekf.filter import EKF, Decimator, EKFConfig, load_config, make_default  # noqa: E402
+from bldc_core.estimator import Decimator  # noqa: E402
+from ekf.filter import EKF, EKFConfig, load_config, make_default  # noqa: E402
 
 #: documented in docs/ekf.md: from a wrong angle (off by pi) and a wrong speed the filter is back
 #: within 10 % of the true speed in this time (measured on the simulated run below: see the test)
@@ -258,14 +260,15 @@ def test_node_decimates_and_publishes_finite_estimates(sim, monkeypatch):
     from sensor_msgs.msg import JointState
 
     from bldc_core import msgconv, rosqos, topics
-    from ekf_node.node import EkfNode
+    from bldc_core.estimator_node import EstimatorNode
+    from ekf_node.node import OPTIONS, _make
 
     monkeypatch.setenv("ROS_DOMAIN_ID", str(150 + os.getpid() % 80))
     monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     ctx = rclpy.context.Context()
     rclpy.init(context=ctx)
     try:
-        node = EkfNode(context=ctx, parameter_overrides=[
+        node = EstimatorNode("ekf_node", _make, OPTIONS, context=ctx, parameter_overrides=[
             Parameter("ekf.rs_ohm", value=TRUE["motor.rs_ohm"]),
             Parameter("ekf.ls_h", value=TRUE["motor.ls_h"]),
             Parameter("ekf.psi_wb", value=TRUE["motor.psi_wb"])])
@@ -289,13 +292,13 @@ def test_node_decimates_and_publishes_finite_estimates(sim, monkeypatch):
             if k in (1000, 1500):  # a NaN sample on a decimation slot: skipped, the next one is taken
                 s = dataclasses.replace(s, ia=math.nan)
             pub.publish(msgconv.sample_to_msg(s))
-            if k % 20 == 0:
-                ex.spin_once(timeout_sec=0.0)
-        for _ in range(200):
+            ex.spin_once(timeout_sec=0.0)  # one callback per call: keep up with the stream
+            ex.spin_once(timeout_sec=0.0)
+        deadline = time.monotonic() + 10.0
+        while (node.count < n or len(got) < n // 10) and time.monotonic() < deadline:
             ex.spin_once(timeout_sec=0.01)
-            if len(got) >= n // 10:
-                break
-        assert node.n_bad == 2
+        assert node.count == n, (node.count, len(got))
+        assert node.bad_messages == 2
         assert len(got) == n // 10
         assert all(m.header.frame_id == "ekf" and math.isfinite(m.twist.twist.angular.z)
                    and m.twist.covariance[35] > 0 for m in got)

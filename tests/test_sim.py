@@ -178,3 +178,23 @@ def test_cli_sim_run_writes_a_lab_csv(tmp_path):
     r = subprocess.run(bldc + ["sim", "run", "--out", str(tmp_path / "x.csv"), "--param", "load.jd=1"],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "load.jd" in r.stderr and not (tmp_path / "x.csv").exists()
+
+
+def test_voltage_replay_explains_a_simulated_run_and_calibration_helps_on_the_real_motor(validation_file):
+    from bldc_core.params import MotorParams
+    from bldc_sim.identify import identify_motor
+    from bldc_sim.replay import voltage_replay
+
+    ref = random_steps(1, np.random.default_rng(0), 8.0)
+    rec = simulate(NOM, ref, Effects(encoder_quant_rpm=0.0), seed=0).recording(0)
+    own = voltage_replay(rec, NOM.motor, NOM.j_total_kgm2)
+    wrong = voltage_replay(rec, MotorParams(psi_wb=0.7 * NOM.motor.psi_wb), NOM.j_total_kgm2)
+    assert own.current_rmse_a < 0.5 * own.current_rms_a and own.speed_rmse_rpm < 30
+    assert wrong.current_rmse_a > 3 * own.current_rmse_a
+    real = read_csv(validation_file)
+    nominal = voltage_replay(real, MotorParams(), NOM.j_total_kgm2, window=2000)
+    p = identify_motor([real])["params"]
+    fitted = voltage_replay(real, MotorParams(rs_ohm=p["rs_ohm"], ls_h=p["ls_h"], psi_wb=p["psi_wb"]), p["j_kgm2"],
+                            p["b_nms"], p["coulomb_nm"], window=2000)
+    assert fitted.current_rmse_a < 0.3 * nominal.current_rmse_a
+    assert fitted.speed_rmse_rpm < 0.2 * nominal.speed_rmse_rpm

@@ -12,8 +12,8 @@
   <exec_depend>geometry_msgs</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-scipy</exec_depend>
+  <exec_depend>bldc_sim_node</exec_depend>  <!-- bldc ekf tune: simulated tuning runs -->
   <test_depend>python3-pytest</test_depend>
-  <test_depend>bldc_sim_node</test_depend>
   <export>
     <build_type>ament_python</build_type>
   </export>

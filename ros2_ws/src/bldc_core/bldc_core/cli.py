@@ -8,7 +8,7 @@ import importlib
 import sys
 
 #: Modules that add subcommands; a package that is not installed simply adds none.
-COMMAND_MODULES = ("bldc_core.evaluate", "bldc_sim.cli", "icl.cli", "ekf.cli", "bldc_tools.cli", "uart_link.cli", "sim2real.cli")
+COMMAND_MODULES = ("bldc_core.evaluate", "bldc_core.results", "bldc_sim.cli", "icl.cli", "ekf.cli", "bldc_tools.cli", "uart_link.cli", "sim2real.cli")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,9 +1,10 @@
 """The one ROS adapter every estimator node uses (the only bldc_core module that imports rclpy, and
-only nodes import it): subscribe to the 1 kHz samples, decimate to 100 Hz the way the lab's
-recordings were sampled (every `decimation`-th sample), step a pure `Estimator`, publish the estimate.
+only nodes import it): subscribe to the 1 kHz samples, decimate to 100 Hz by the time stamps the way
+the lab's recordings were sampled (estimator.Decimator), step a pure `Estimator`, publish.
 
-An estimate that is not valid (warm-up, rejected input) is published with NaN speed and covariance
--1 (see msgconv.estimate_to_msg) only if `publish_invalid` is set; by default it is not published.
+Samples with NaN/inf are counted and skipped before decimation (they never take a 100 Hz slot). An
+estimate that is not valid (warm-up, rejected input, divergence reset) is published with NaN speed
+and covariance -1 (see msgconv.estimate_to_msg) only if `publish_invalid` is set; by default not.
 """
 
 from __future__ import annotations
@@ -16,11 +17,13 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 
 from . import msgconv, rosparams, rosqos, topics
+from .estimator import Decimator
 
 COMMON_OPTIONS = {
     "samples_topic": (topics.SAMPLES, "input: 1 kHz drive samples (sensor_msgs/JointState)"),
     "estimate_topic": ("", "output topic; empty = /bldc/estimate/<estimator name>"),
-    "decimation": (10, "use every n-th input sample (1 kHz / 10 = the estimators' 100 Hz)"),
+    "rate_hz": (100.0, "estimation rate: the first sample at or after each 1/rate_hz of stamp time is used "
+                       "(100 Hz, every 10th sample of the 1 kHz stream)"),
     "publish_invalid": (False, "also publish warm-up / rejected-input estimates (NaN speed, covariance -1)"),
     "qos": ("reliable", "sample QoS, must match the publisher: reliable | sensor_data | best_effort_deep"),
 }
@@ -33,7 +36,10 @@ class EstimatorNode(Node):
             rosparams.declare(self, name, default, text)
         self.opt = {k: self.get_parameter(k).value for k in {**COMMON_OPTIONS, **options}}
         self.estimator = make(self)
-        self.decimation = max(1, int(self.opt["decimation"]))
+        rate = rosparams.to_number("rate_hz", self.opt["rate_hz"], 100.0)
+        if not rate > 0:
+            raise ValueError(f"parameter 'rate_hz' must be > 0 Hz, got {rate}")
+        self.decimator = Decimator(1.0 / rate)
         from geometry_msgs.msg import TwistWithCovarianceStamped
         from sensor_msgs.msg import JointState
 
@@ -43,21 +49,21 @@ class EstimatorNode(Node):
         self.count = 0
         self.published = 0
         self.bad_messages = 0
-        self.get_logger().info(f"{self.estimator.name}: {self.opt['samples_topic']} -> {out}, "
-                               f"every {self.decimation}th sample")
+        self.get_logger().info(f"{self.estimator.name}: {self.opt['samples_topic']} -> {out} at {rate:g} Hz")
 
     def _on_sample(self, msg):
         self.count += 1
-        if (self.count - 1) % self.decimation:
-            return
         try:
-            drive = msgconv.msg_to_sample(msg)
+            sample = msgconv.msg_to_sample(msg).sample
+            if not sample.is_finite():
+                raise ValueError("NaN/inf in the sample")
         except ValueError as exc:
             self.bad_messages += 1
-            if self.bad_messages <= 5:
-                self.get_logger().warning(f"bad sample message: {exc}")
+            self.get_logger().warning(f"sample skipped: {exc}", throttle_duration_sec=5.0)
             return
-        est = self.estimator.step(drive.sample)
+        if not self.decimator.accept(sample.t_s):
+            return
+        est = self.estimator.step(sample)
         if est.valid or self.opt["publish_invalid"]:
             self.pub.publish(msgconv.estimate_to_msg(est, stamp=msg.header.stamp))
             self.published += 1

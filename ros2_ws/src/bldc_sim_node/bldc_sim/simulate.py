@@ -37,6 +37,14 @@ class SimResult:
         return Recording({c: v[k].copy() for c, v in log.items()}, name=name, meta=dict(self.meta))
 
 
+def electrical_step(i_dq, v_dq, we, rs, ls, psi, dt):
+    """Rotor-frame current after dt with v_dq and the electrical speed we held: the exact solution of
+    Ls di/dt = v - Rs i - j we Ls i - j we psi (stable at any speed and step)."""
+    a = -rs / ls - 1j * we
+    ea_dt = np.exp(a * dt)
+    return ea_dt * i_dq + (ea_dt - 1.0) / a * ((v_dq - 1j * we * psi) / ls)
+
+
 class ClosedLoop:
     """The drive + motor state of a batch of n motors, advanced one speed-loop period (1 ms) per `step`.
 
@@ -163,10 +171,7 @@ class ClosedLoop:
             # --- electrical plant, exact for frozen speed; the inverter holds v_ab while the rotor
             # turns, so the rotor-frame voltage is taken at the mid-step angle
             we = pp * omega
-            a = -self.rs / self.ls - 1j * we
-            ea_dt = np.exp(a * dt)
-            u_in = (v_ab / (rot_e * np.exp(0.5j * we * dt)) - 1j * we * self.psi) / self.ls
-            i_dq = ea_dt * i_dq + (ea_dt - 1.0) / a * u_in
+            i_dq = electrical_step(i_dq, v_ab / (rot_e * np.exp(0.5j * we * dt)), we, self.rs, self.ls, self.psi, dt)
             if tripped is not None:  # open phases: no current (back-EMF below the bus voltage)
                 i_dq = np.where(tripped, 0.0, i_dq)
                 v_ab_cmd = np.where(tripped, 0.0, v_ab_cmd)

@@ -123,7 +123,7 @@ def cmd_calibrate(args):
     _guard_validation(args.recordings, args.allow_test_files)
     recs = [read_csv(p) for p in args.recordings]
     res = identify_motor(recs, args.pole_pairs)
-    doc = {"recordings": [str(p) for p in args.recordings], **res}
+    doc = {"recordings": [Path(p).name for p in args.recordings], **res}
     if args.out:
         cfg = replace(load_config(args.base), pole_pairs=args.pole_pairs,
                       **{k: v for k, v in res["params"].items() if k in ("rs_ohm", "ls_h", "psi_wb")})
@@ -153,7 +153,7 @@ def cmd_tune(args):
     res = tune(base, rec, n_trials=args.trials, seed=args.seed, timeout_s=args.timeout,
                restart_weight=args.restart_weight, sims=sims, sim_weight=args.sim_weight,
                log=lambda m: print(m, file=sys.stderr) if sys.stderr.isatty() else None)
-    meta = {"tuning": {"recording": str(args.recording), "sampler": "optuna TPE", "trials": res["n_trials"],
+    meta = {"tuning": {"recording": Path(args.recording).name, "sampler": "optuna TPE", "trials": res["n_trials"],
                        "seed": args.seed, "restart_weight": args.restart_weight,
                        "simulated_runs": {"n": len(sims), "weight": args.sim_weight, "motor": sim_params},
                        "wall_s": res["wall_s"], "best": res["best"], "best_log10": res["best_log10"]}}
@@ -183,18 +183,24 @@ def cmd_bench(args):
 
     cfg = load_config(args.config)
     files = real_files(args.real_dir)
-    os.environ.setdefault("OMP_NUM_THREADS", "1")  # the filter is scalar/4x4 numpy: one thread
     timing_file = next((f for f in files if f.name.startswith(VALIDATION_PREFIX)), files[0])
     samples = _samples(read_csv(timing_file))
     ekf = EKF(cfg)
     clock = time.perf_counter_ns
     times = []
-    for _ in range(max(1, args.repeats)):
-        ekf.reset()
-        for s in samples:
-            t0 = clock()
-            ekf.step(s)
-            times.append(clock() - t0)
+    affinity = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
+    if affinity:  # one CPU: the filter is scalar / 4x4 numpy and must not lean on a thread pool
+        os.sched_setaffinity(0, {min(affinity)})
+    try:
+        for _ in range(max(1, args.repeats)):
+            ekf.reset()
+            for s in samples:
+                t0 = clock()
+                ekf.step(s)
+                times.append(clock() - t0)
+    finally:
+        if affinity:
+            os.sched_setaffinity(0, affinity)
     t_us = np.asarray(times) / 1e3
     rows = evaluate_files(cfg, files)
     median = float(np.median(t_us))

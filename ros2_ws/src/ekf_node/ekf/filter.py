@@ -375,27 +375,3 @@ def make_default(config: str | Path | None = None, **options) -> EKF:
     if options:
         cfg = cfg.with_overrides(**options)
     return EKF(cfg)
-
-
-class Decimator:
-    """Phase-locked decimation of a sample stream by its time stamps: passes the first sample, then
-    the first sample at or after each further `period_s` (every 10th of a clean 1 kHz stream, like
-    the lab's 100 Hz recordings). A stream that jumps back in time or far ahead re-locks."""
-
-    def __init__(self, period_s: float = 0.01, tol_s: float = 0.0005):
-        self.period_s, self.tol_s = float(period_s), float(tol_s)
-        self._next = None
-
-    def reset(self) -> None:
-        self._next = None
-
-    def accept(self, t_s: float) -> bool:
-        if self._next is None or t_s < self._next - self.period_s or t_s > self._next + 10 * self.period_s:
-            self._next = t_s + self.period_s
-            return True
-        if t_s >= self._next - self.tol_s:
-            self._next += self.period_s
-            if t_s >= self._next - self.tol_s:  # late sample: keep the grid, skip missed slots
-                self._next = t_s + self.period_s
-            return True
-        return False

@@ -20,6 +20,12 @@ class Normalisation:
     i_scale_a: float = 0.5
     omega_scale_rpm: float = 400.0
     rotate: bool = True
+    # > 0: also turn each token back by the electrical angle the fed-back estimates predict since it
+    # (pole pairs of the motor). Above the alias limit (~430 rpm at 100 Hz, p = 7) the sampled phasors
+    # turn by more than pi per step; in the predicted frame only the *error* of the estimate remains
+    # as rotation, which stays unambiguous while that error is below the alias limit.
+    demodulate_pole_pairs: int = 0
+    ts_s: float = 0.01
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -29,13 +35,21 @@ def window_features(ia, ib, va, vb, fb_rpm, norm: Normalisation) -> np.ndarray:
     """Arrays (..., context) -> features (..., context, 5), float32."""
     i = (np.asarray(ia) + 1j * np.asarray(ib)) / norm.i_scale_a
     v = (np.asarray(va) + 1j * np.asarray(vb)) / norm.v_scale_v
+    fb_arr = np.asarray(fb_rpm, dtype=np.float64)
+    if norm.demodulate_pole_pairs:
+        # token j+1 carries the estimate of step j: the advance from token j to j+1 is p * w_j * Ts
+        adv = norm.demodulate_pole_pairs * fb_arr[..., 1:] * (2 * np.pi / 60) * norm.ts_s
+        phi = np.concatenate([np.cumsum(adv[..., ::-1], axis=-1)[..., ::-1], np.zeros(adv.shape[:-1] + (1,))], axis=-1)
+        turn = np.exp(1j * phi)  # predicted angle still to go from token j to the last token
+        i = i * turn
+        v = v * turn
     if norm.rotate:
         last = v[..., -1:]
         mag = np.abs(last)
         rot = np.where(mag > 1e-9, np.conj(last) / np.maximum(mag, 1e-12), 1.0)
         i = i * rot
         v = v * rot
-    fb = np.asarray(fb_rpm) / norm.omega_scale_rpm
+    fb = fb_arr / norm.omega_scale_rpm
     return np.stack([i.real, i.imag, v.real, v.imag, fb], axis=-1).astype(np.float32)
 
 
