@@ -10,7 +10,7 @@ from icl.features import Normalisation, window_features
 from icl.infer import rollout
 from icl.model import ModelConfig, SpeedTransformer
 from icl.stream import IclEstimator, NumpyForward, default_checkpoint, export_onnx
-from icl.train import TrainConfig, load_checkpoint, save_checkpoint, train
+from icl.train import TrainConfig, load_checkpoint, train
 
 
 def test_reference_configuration_is_the_papers():
@@ -109,3 +109,59 @@ def test_training_runs_resumes_and_saves_plain_dicts(tmp_path):
     cfg.steps = 45
     _, hist2 = train(cfg, tmp_path / "ck2.pt", resume=tmp_path / "ck.last.pt", log=lambda *a, **k: None)
     assert hist2[-1]["step"] == 45 and hist2[0]["step"] == 15
+
+
+def test_node_publishes_estimates_from_the_sample_stream(validation_file, monkeypatch):
+    rclpy = pytest.importorskip("rclpy")
+    import os
+    import time
+
+    from geometry_msgs.msg import TwistWithCovarianceStamped
+    from rclpy.executors import SingleThreadedExecutor
+    from sensor_msgs.msg import JointState
+
+    from bldc_core import msgconv, rosqos, topics
+    from bldc_core.estimator_node import EstimatorNode
+    from icl_estimator_node.node import OPTIONS, _make
+
+    monkeypatch.setenv("ROS_DOMAIN_ID", str(100 + os.getpid() % 50))
+    monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    rec = read_csv(validation_file).slice(0, 200)
+    ctx = rclpy.context.Context()
+    rclpy.init(context=ctx)
+    try:
+        node = EstimatorNode("icl_estimator_node", _make, OPTIONS, context=ctx)
+        peer = rclpy.create_node("icl_test_peer", context=ctx)
+        got = []
+        peer.create_subscription(TwistWithCovarianceStamped, topics.estimate_topic("icl"), got.append, rosqos.qos("estimate"))
+        pub = peer.create_publisher(JointState, topics.SAMPLES, rosqos.qos("samples"))
+        ex = SingleThreadedExecutor(context=ctx)
+        ex.add_node(node)
+        ex.add_node(peer)
+        for _ in range(100):
+            ex.spin_once(timeout_sec=0.02)
+            if pub.get_subscription_count():
+                break
+        # a 1 kHz stream made of each 100 Hz sample and 9 copies 1 ms apart: the node must pick the originals
+        for k in range(len(rec)):
+            for j in range(10):
+                s = Sample(rec["t"][k] + j * 1e-3, rec["va"][k], rec["vb"][k], rec["ia"][k], rec["ib"][k])
+                if j == 3:
+                    s = Sample(s.t_s, math.nan, 0.0, 0.0, 0.0)
+                pub.publish(msgconv.sample_to_msg(s))
+                ex.spin_once(timeout_sec=0.0)
+                ex.spin_once(timeout_sec=0.0)
+        deadline = time.monotonic() + 10
+        while (len(got) < len(rec) - 9 or node.count < 10 * len(rec)) and time.monotonic() < deadline:
+            ex.spin_once(timeout_sec=0.01)
+        assert node.bad_messages == len(rec)
+        assert len(got) == len(rec) - 9  # warm-up estimates are withheld
+        offline = run_estimator(IclEstimator(default_checkpoint("low")), rec)
+        online = np.array([m.twist.twist.angular.z for m in got]) * 60 / (2 * np.pi)
+        assert np.allclose(online, offline[9:], atol=1e-3)
+        assert all(m.header.frame_id == "icl" for m in got)
+        ex.shutdown()
+        node.destroy_node()
+        peer.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=ctx)
