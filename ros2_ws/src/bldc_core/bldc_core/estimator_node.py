@@ -93,7 +93,10 @@ def run(node_factory, args=None, prog="node") -> int:
     executor = make_executor()
     executor.add_node(node)
     try:
-        executor.spin()
+        # spin_once in a loop: EventsExecutor.spin() (rclpy 7.1.6) burns a core while idle and does
+        # not return on shutdown (measured: 0.1 % vs ~80 % CPU with no input)
+        while rclpy.ok():
+            executor.spin_once(timeout_sec=0.1)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:

@@ -40,6 +40,11 @@ def register(sub, bench):
     ds.add_argument("--workers", type=int, default=None)
     ds.add_argument("--out", required=True)
     ds.set_defaults(func=cmd_dataset)
+    va = simsub.add_parser("validate", help="voltage replay of recordings at nominal and calibrated parameters")
+    va.add_argument("files", nargs="+")
+    va.add_argument("--figures", default=None, help="directory for sim_validation.png")
+    va.add_argument("--json", default=None)
+    va.set_defaults(func=cmd_validate)
     sim.set_defaults(func=lambda a: sim.print_help() or 2)
 
     b = bench.add_parser("sim", help="simulate the paper's training set size (1000 x 5 s) and time it")
@@ -72,6 +77,18 @@ def cmd_run(args):
                       "wall_s": round(time.time() - t0, 3), "omega_max_rpm": round(float(w.max()), 1),
                       "tracking_rmse_rpm": round(float(np.sqrt(np.mean((w - r) ** 2))), 2),
                       "effects": eff.active()}))
+    return 0
+
+
+def cmd_validate(args):
+    from .replay import validate
+
+    res = validate(args.files, args.figures)
+    text = json.dumps(res, indent=2)
+    print(text)
+    if args.json:
+        with open(args.json, "w") as f:
+            f.write(text + "\n")
     return 0
 
 

@@ -24,19 +24,22 @@ residual of the block minima around the fit (`bound_ns()`); the bench measures t
 
 from __future__ import annotations
 
+import math
 from collections import deque
 
 import numpy as np
 
 
 class ClockSync:
-    def __init__(self, tick_hz: float, block_s: float = 1.0, window_s: float = 60.0, min_span_s: float = 5.0):
+    def __init__(self, tick_hz: float, block_s: float = 1.0, window_s: float = 60.0, min_span_s: float = 5.0,
+                 max_drift_ppm: float = 1000.0):
         if not tick_hz > 0:
             raise ValueError(f"tick rate must be > 0 Hz, got {tick_hz}")
         self.p0 = 1e9 / tick_hz  # ns per tick
         self.block_ticks = int(round(block_s * tick_hz))
         self.window_blocks = max(3, int(round(window_s / block_s)))
         self.min_span_ticks = min_span_s * tick_hz
+        self.max_drift = max_drift_ppm * 1e-6 * self.p0  # a crystal is within +-50 ppm, an RC oscillator ~1 %
         self.reset()
 
     def reset(self):
@@ -82,8 +85,10 @@ class ClockSync:
         xs = np.array([p[0] for p in self.blocks], dtype=np.float64)
         ys = np.array([p[1] for p in self.blocks], dtype=np.float64)
         if xs.size < 3 or xs[-1] - xs[0] < self.min_span_ticks:  # too short for a drift: offset only
-            self.a = float(np.min(ys - self.b * xs))
-            self.spread_ns = float(np.max(ys - self.b * xs) - self.a) if xs.size > 1 else 0.0
+            r = ys - self.b * xs
+            self.a = float(r.min())
+            near = r[r <= self.a + 2e5]  # blocks whose minimum is late as a whole do not count
+            self.spread_ns = float(near.max() - self.a)
             return
         keep = np.ones(xs.size, dtype=bool)
         for _ in range(2):
@@ -95,6 +100,9 @@ class ClockSync:
                 keep[:] = True
                 break
         b, a = np.polyfit(xs[keep], ys[keep], 1)
+        if abs(b) > self.max_drift:  # not a clock: the board (or its emulator) is falling behind; keep the limit
+            b = math.copysign(self.max_drift, b)
+            a = float(np.median(ys[keep] - b * xs[keep]))
         # the line is a lower envelope: shift it down to the lowest kept minimum
         res = ys[keep] - (a + b * xs[keep])
         self.a, self.b = float(a + res.min()), float(b)

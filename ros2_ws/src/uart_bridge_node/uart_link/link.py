@@ -52,7 +52,7 @@ class LinkConfig:
     request_timeout_s: float = 0.25   # response timeout of one MCP request
     retries: int = 3                  # re-sends of a request before the link counts as lost
     keepalive_s: float = 0.1          # period of the STATUS + FAULTS_FLAGS poll while streaming
-    watchdog_s: float = 0.25          # no valid packet this long while streaming = link lost
+    watchdog_s: float = 0.5           # no valid packet this long while streaming = link lost (this PC stalls 35-180 ms)
     reconnect_s: float = 0.2          # retry period to reopen a vanished port
     beacon_period_s: float = 0.35     # beacon / ping repeat period in the handshake (ASPEP TBEACON)
     max_speed_rad_s: float = 314.159  # |speed reference| limit (3000 rpm)
@@ -387,7 +387,6 @@ class Session:
         self.state = "setup"
         self.error = ""
         self.parser.accept = {fr.ASYNC, fr.RESPONSE, fr.NACK}
-        self._ts32, self._last_pub_tick = None, None
         for r in list(self._queue):
             if not r.critical:
                 self._queue.remove(r)
@@ -454,11 +453,12 @@ class Session:
         if r is None or now < r.deadline:
             return
         self.st.timeouts += 1
+        if r.stage == "pinging":  # the ping went unanswered too: that costs a try
+            r.attempts += 1
         if r.attempts > self.cfg.retries:
             self._resend(r, now)  # fails it
             return
         r.stage, r.deadline = "pinging", now + self.cfg.request_timeout_s
-        r.attempts += 1
         self._send_ping(now)
 
     # --- request continuations -----------------------------------------------------------------
@@ -608,13 +608,11 @@ class Session:
                               or self.state not in ("setup", "streaming")):
             self._closed = True
             return
-        if self.state in ("beacon", "ping") and now >= self._hs_deadline:
-            if self._hs_tries >= 20 and self.state == "ping":
+        if self.state == "beacon" and now >= self._hs_deadline:
+            self._send_beacon(self._our_caps(), now)  # (re)start the negotiation from our capabilities
+        elif self.state == "ping" and now >= self._hs_deadline:
+            if self._hs_tries >= 5:
                 self._begin_handshake(now)
-            elif self.state == "beacon":
-                self._send_beacon(self._hs_caps if self._hs_tries < 3 else self._our_caps(), now)
-                if self._hs_tries > 3:
-                    self._hs_tries = 1
             else:
                 self._hs_tries += 1
                 self._hs_deadline = now + self.cfg.beacon_period_s
@@ -681,7 +679,7 @@ class Session:
         ts, recs, mf = d
         n = recs.shape[0]
         if self._ts32 is None:
-            tick0 = self._tick64 + (1 << 33) if self._last_pub_tick is not None else ts
+            tick0 = ts
         else:
             diff = (ts - self._ts32) & 0xFFFFFFFF
             if diff >= 1 << 31:
@@ -689,13 +687,14 @@ class Session:
                 if back <= 10 * self.cfg.board_hf_hz:  # an old packet: never publish it again
                     self.st.duplicates += n
                     return
-                self.st.board_resets += 1
+                self.st.board_resets += 1  # the counter restarted: new time base, stamps still go forward
                 self._event("board_counter_reset", back_ticks=back)
                 self.sync.reset()
                 self.stamper.rebase()
                 self._last_pub_tick = None
-                diff = 1 << 33  # a fresh tick range
-            tick0 = self._tick64 + diff
+                tick0 = ts
+            else:
+                tick0 = self._tick64 + diff
         self._ts32, self._tick64 = ts, tick0
         ticks = tick0 + self.decim * np.arange(n, dtype=np.int64)
         if self._last_pub_tick is not None:
@@ -707,10 +706,8 @@ class Session:
                     return
             gap, rem = divmod(int(ticks[0] - self._last_pub_tick), self.decim)
             if rem:
-                self.st.phase_jumps += 1
+                self.st.phase_jumps += 1  # datalog restarted on another HF phase
             self.st.missing_samples += gap - 1 if not rem else gap
-        if not self.sync.ready or self._last_pub_tick is None:
-            self.sync.reset() if self._last_pub_tick is None and self.sync.ready and self.st.board_resets else None
         self.sync.update(int(ticks[-1]), arrival_ns)
         stamps = self.stamper.stamps(ticks)
         self._last_pub_tick = int(ticks[-1])

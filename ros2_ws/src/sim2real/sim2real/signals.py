@@ -1,0 +1,107 @@
+"""A recording turned into the signals the residual model works on, and the samples it may use.
+
+* Electrical angle unwrapped with the encoder speed resolving the 2*pi ambiguity; the electrical
+  speed at each sample is the central difference of that angle (exact for the simulator's logs and far
+  better than the lab's held, ~3 rpm quantised encoder speed).
+* Rotor-frame (encoder-frame) current and voltage. The logged voltage is turned forward by
+  we * TD0: the simulator computes a PWM period's command at the period's first angle and holds it
+  while the rotor turns, so the voltage acting on the rotor frame leads the logged one by half a PWM
+  period on average (TD0 = current_pi.ts_s / 2). With it the clean simulator satisfies the quasi-static
+  voltage equation exactly in steady state.
+* Masks: idle samples (no voltage, no current: nothing to explain) and drive events (angle frozen
+  while the drive is active, e.g. an alignment after a trip; voltage and current collapsing to zero
+  while the rotor turns, a trip) are excluded from fitting and from the gap; the report counts them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from bldc_core.params import SimParams
+from bldc_core.units import RAD_S_PER_RPM
+
+#: Half a PWM period: the mean lead of the applied over the logged rotor-frame voltage (see above).
+TD0_S = float(SimParams().current_pi.ts_s) / 2.0
+POLE_PAIRS = SimParams().motor.pole_pairs
+
+
+@dataclass
+class Signals:
+    name: str
+    ts: float
+    t: np.ndarray
+    theta: np.ndarray        # logged electrical angle (rad, wrapped)
+    theta_u: np.ndarray      # unwrapped
+    we: np.ndarray           # electrical speed at the samples (rad/s)
+    w_enc: np.ndarray        # encoder speed as logged (rad/s mechanical)
+    i_ab: np.ndarray         # complex alpha + j beta (A)
+    v_ab: np.ndarray
+    i: np.ndarray            # rotor (encoder) frame current
+    v: np.ndarray            # rotor-frame voltage, turned forward by we * TD0
+    valid: np.ndarray        # samples used for fitting and the gap
+    idle: np.ndarray
+    event: np.ndarray        # drive events (alignment, trip)
+    pole_pairs: int = POLE_PAIRS
+    meta: dict = field(default_factory=dict)
+
+    def __len__(self):
+        return len(self.t)
+
+    @property
+    def w(self):
+        """Mechanical speed at the samples (rad/s)."""
+        return self.we / self.pole_pairs
+
+
+def _runs(mask):
+    """(start, length) of each run of True."""
+    m = np.r_[False, np.asarray(mask, bool), False]
+    d = np.diff(m.astype(int))
+    starts, ends = np.flatnonzero(d == 1), np.flatnonzero(d == -1)
+    return list(zip(starts, ends - starts))
+
+
+def _dilate(mask, k):
+    if k <= 0 or not mask.any():
+        return mask
+    out = mask.copy()
+    for s in range(1, k + 1):
+        out[s:] |= mask[:-s]
+        out[:-s] |= mask[s:]
+    return out
+
+
+def prepare(rec, pole_pairs: int = POLE_PAIRS, td0_s: float = TD0_S) -> Signals:
+    t = np.asarray(rec["t"], float)
+    ts = float(np.median(np.diff(t)))
+    th = np.asarray(rec["theta_e"], float)
+    w_enc = np.asarray(rec["omega"], float) * RAD_S_PER_RPM
+    i_ab = np.asarray(rec["ia"], float) + 1j * np.asarray(rec["ib"], float)
+    v_ab = np.asarray(rec["va"], float) + 1j * np.asarray(rec["vb"], float)
+    n = len(t)
+    # unwrap: the advance predicted by the encoder speed picks the 2*pi branch
+    d = np.diff(th)
+    pred = pole_pairs * 0.5 * (w_enc[1:] + w_enc[:-1]) * np.diff(t)
+    d = pred + (d - pred + np.pi) % (2 * np.pi) - np.pi
+    th_u = np.r_[th[0], th[0] + np.cumsum(d)]
+    we = np.gradient(th_u, t) if n > 2 else np.zeros(n)
+    rot = np.exp(-1j * th)
+    i = i_ab * rot
+    v = v_ab * rot * np.exp(1j * we * td0_s)
+    # masks
+    idle = (np.abs(v_ab) < 0.05) & (np.abs(i_ab) < 0.03)
+    frozen = np.r_[False, np.abs(np.diff(th)) < 1e-9]
+    frozen = frozen | np.r_[frozen[1:], False]
+    event = np.zeros(n, bool)
+    for s, ln in _runs(frozen & ~idle):
+        if ln >= 3:
+            event[s:s + ln] = True
+    for s, ln in _runs(idle):  # a collapse to zero in the middle of a run, while the rotor turns
+        if s > 0 and s + ln < n and np.abs(we[max(0, s - 2):s + ln + 2]).max() > 5.0:
+            event[s:s + ln] = True
+    event = _dilate(event, 2)
+    valid = ~idle & ~event
+    return Signals(getattr(rec, "name", "recording"), ts, t, th, th_u, we, w_enc, i_ab, v_ab, i, v, valid,
+                   idle, event, pole_pairs)
