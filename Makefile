@@ -23,6 +23,16 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	$(VENV)/bin/bldc bench sim
+	$(VENV)/bin/bldc bench icl
+	$(VENV)/bin/bldc bench ekf
+
+# Reproduce the shipped transformer checkpoints from scratch (CPU; see docs/icl.md for timings)
+train: $(STAMP)
+	$(VENV)/bin/bldc train --config configs/icl_low.json --out runs/icl_low.pt
+	$(VENV)/bin/bldc icl tune-filter runs/icl_low.pt
+	$(VENV)/bin/bldc icl ship runs/icl_low.pt --kind low
+	$(VENV)/bin/bldc train --config configs/icl_high.json --out runs/icl_high.pt
+	$(VENV)/bin/bldc icl ship runs/icl_high.pt --kind high
 
 clean:
 	rm -rf $(VENV) ros2_ws/build ros2_ws/install ros2_ws/log

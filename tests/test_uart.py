@@ -148,15 +148,14 @@ def test_scaling_is_exactly_invertible():
     assert sc.from_si([[1e9, 0, 0, 0, 0, 0]])[1] == 1  # saturation is counted
 
 
-def test_bench_matching_tells_equal_values_apart_by_time():
-    sent = np.zeros((6, 6), np.int16)
-    sent[0, 0] = 5
-    due = np.arange(6) * 1_000_000_000  # 1 s apart: beyond the 250 ms matching window
-    intact = np.array([True, True, False, True, True, True])
-    pub = sent[[0, 3, 4]]
-    m = match(sent, pub, intact, due, due[[0, 3, 4]] + 7)
-    assert m.tolist() == [0, 3, 4]
+def test_bench_matching_is_exact_on_repeated_values():
+    sent = np.zeros((8, 6), np.int16)
+    sent[0, 0], sent[5, 0] = 5, 6
+    intact = np.array([True, True, False, True, True, True, True, True])
+    m = match(sent, sent[[0, 2, 3, 5, 6]], intact)  # rows 2 and 3 are equal: row 2 was damaged
+    assert m.tolist() == [0, 1, 3, 5, 6] and intact[m].all()
     assert match(sent, np.array([[9, 9, 9, 9, 9, 9]], np.int16)).tolist() == [-1]
+    assert match(sent, sent[[5, 0]]).tolist() == [5, -2]  # out of order
 
 
 # --- clock sync ----------------------------------------------------------------------------------
@@ -172,12 +171,14 @@ def test_clock_sync_estimates_drift_and_stamps_stay_monotonic():
         ticks = (pkt * 10 + np.arange(10)) * 10
         true = t0 + ticks * 1e5 * (1 + ppm * 1e-6)
         delay = d_min + rng.exponential(3e6) + (150e6 if rng.random() < 0.01 else 0.0)
+        if 1200 <= pkt < 1700:  # 5 s in which every packet is late, growing to 100 ms (a starved sender)
+            delay += (pkt - 1200) * 2e5
         sync.update(int(ticks[-1]), int(true[-1] + delay))
         st = stamper.stamps(ticks)
         assert last is None or st[0] > last
         assert np.all(np.diff(st) > 0)
         last = st[-1]
-        if pkt > 2000:
+        if pkt > 2200 or 300 < pkt < 1200:
             errs.append(np.abs(st - (true + d_min)).max())
     assert abs(sync.drift_ppm - ppm) < 10
     assert max(errs) < 1.0e6  # < 1 ms from sample instant + d_min after convergence
@@ -241,6 +242,22 @@ def test_start_needs_a_confirmed_handshake_and_refs_are_limited():
     assert s._ref_out == pytest.approx(10.0)  # 100 rad/s^2 for 0.1 s
 
 
+def test_handshake_accepts_a_late_ping_answer():
+    s = Session(LinkConfig(port="none"))
+    s._begin_handshake(0.0)
+    caps = s._hs_caps
+    s.feed(s.framing.encode(fr.BEACON, info=caps.info()), 0, 0.0)
+    assert s.state == "ping"
+    first = s._ping_no
+    s._tick(0.5, False)  # no answer in time: a second ping goes out
+    assert s._ping_no != first and s.state == "ping"
+    board = fr.AspepFraming("board")
+    s.feed(board.encode(fr.PING, info=fr.ping_info(1, 0, (first + 7) & 0xFFFF)), 0, 0.6)
+    assert s.state == "ping"  # a number we never sent
+    s.feed(board.encode(fr.PING, info=fr.ping_info(1, 0, first)), 0, 0.6)  # the answer to the first one
+    assert s.state == "setup" and s._queue[0].name == "STOP_MOTOR"  # and setup opens with STOP
+
+
 def test_session_recovers_from_corruption_and_disconnect(emulator):
     from uart_link.emulator import FaultPlan
 
@@ -265,7 +282,7 @@ def test_session_recovers_from_corruption_and_disconnect(emulator):
     sent_status = log[:, 2]
     # every published sample comes from an intact packet, and the bridge counted every missing one
     pub = np.concatenate([mcp.Scaling().from_si(g[1])[0] for g in got])
-    m = match(log[:, 3:].astype(np.int16), pub, sent_status == 0, log[:, 1], stamps)
+    m = match(log[:, 4:].astype(np.int16), pub, sent_status == 0)
     assert np.all(m >= 0) and np.all(sent_status[m] == 0)
     span = (log[m[-1], 0] - log[m[0], 0]) // 10 + 1
     assert s.st.missing_samples == span - len(m)
@@ -366,7 +383,7 @@ def test_bridge_node_streams_stamps_and_stops(tmp_path):
     assert samples[0].header.frame_id == "evspin32g4"
     d = np.load(rec)
     pub = _raw_of(np.array([m.position for m in samples]), mcp.Scaling())
-    m = match(d["raw"], pub, d["status"] == 0, d["due_ns"], st)
+    m = match(d["raw"], pub, d["status"] == 0)
     assert np.all(m >= 0) and np.all(d["status"][m] == 0)  # nothing corrupted was published
     with open(stats) as f:
         s = json.load(f)["stats"]

@@ -105,12 +105,17 @@ def score_segments(series: dict, window=PAPER_WINDOW, ref_rpm=None) -> dict:
 
 
 def to_estimator_rate(rec: Recording) -> Recording:
-    """Decimate a faster stream (e.g. 1 kHz) to 100 Hz by taking every n-th sample, as the lab logs."""
+    """Decimate a faster stream (e.g. 1 kHz) to 100 Hz the way the estimator nodes do
+    (estimator.Decimator: the first sample at or after each 10 ms of stamp time, re-locking after a
+    gap), which for a clean stream is every 10th sample, as the lab logs."""
+    from .estimator import Decimator
+
     ts = rec.ts_s
     if not np.isfinite(ts) or ts > 0.9 * TS_ESTIMATOR_S:
         return rec
-    step = int(round(TS_ESTIMATOR_S / ts))
-    return Recording({k: v[::step] for k, v in rec.columns.items()}, rec.name, dict(rec.meta))
+    dec = Decimator(TS_ESTIMATOR_S)
+    keep = np.fromiter((dec.accept(t) for t in np.asarray(rec["t"], float)), bool, len(rec))
+    return Recording({k: v[keep] for k, v in rec.columns.items()}, rec.name, dict(rec.meta))
 
 
 def evaluate_files(paths, estimators, window=PAPER_WINDOW, estimates_out=None, options=None,
@@ -137,7 +142,7 @@ def evaluate_files(paths, estimators, window=PAPER_WINDOW, estimates_out=None, o
             for key in ("rmse_rpm", "mae_rpm", "max_rpm"):
                 entry[key][name] = round(s[key], 3)
             e = (np.asarray(est_rpm)[:window] - truth[:window])
-            pooled.setdefault(name, []).append(e)
+            pooled.setdefault(name, []).append(e[np.isfinite(e)])  # as score(): missing estimates are not scored
         entry["segments"] = score_segments(series, window, rec["r"] if "r" in rec else None)
         result["files"][Path(path).name] = entry
         if series_out is not None:

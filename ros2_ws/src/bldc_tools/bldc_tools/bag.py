@@ -33,7 +33,7 @@ MAGIC = b"\x89MCAP0\r\n"
 INFINITE = {"sec": 9223372036, "nsec": 854775807}  # rosbag2's spelling of an infinite duration
 
 
-class BagError(RuntimeError):
+class BagError(ValueError):
     """A bag that cannot be written or read; the message names the file and what to do."""
 
 
@@ -428,7 +428,6 @@ def recover(path, out=None, overwrite: bool = False) -> dict:
     disk full). Stops at the first incomplete or corrupt record (chunk CRCs are checked). The output
     is `<name>.recovered.mcap` unless `out` is given; returns what was kept and dropped."""
     from mcap.records import Channel, Footer, Message, Metadata, Schema
-    from mcap.stream_reader import StreamReader
 
     src = Path(path)
     dst = Path(out) if out else src.with_name(src.stem + ".recovered.mcap")
@@ -459,7 +458,7 @@ def recover(path, out=None, overwrite: bool = False) -> dict:
                     break
                 body = f.read(length)
                 try:
-                    records = list(StreamReader(io.BytesIO(head + body), skip_magic=True, validate_crcs=True).records)
+                    records = _parse_record(head + body)
                 except Exception as exc:  # noqa: BLE001 - corrupt record: keep what came before it
                     stop_reason = f"corrupt record at byte {pos} ({type(exc).__name__}: {exc})"
                     break
@@ -509,6 +508,22 @@ def recover(path, out=None, overwrite: bool = False) -> dict:
     return {"source": str(src), "out": str(dst), "messages": sum(counts.values()), "topics": counts,
             "source_bytes": size, "kept_bytes": good_bytes, "dropped_bytes": size - good_bytes,
             "stopped_at": stop_reason, "was_clean": clean}
+
+
+def _parse_record(raw: bytes) -> list:
+    """The records of one complete MCAP record (a chunk yields its messages, CRC-checked)."""
+    from mcap.exceptions import EndOfFile
+    from mcap.stream_reader import StreamReader
+
+    sr = StreamReader(io.BytesIO(raw), skip_magic=True, validate_crcs=True)
+    out = []
+    try:
+        for r in sr.records:
+            out.append(r)
+    except EndOfFile:
+        if sr._stream.count != len(raw):
+            raise ValueError(f"record ends after {sr._stream.count} of {len(raw)} bytes") from None
+    return out
 
 
 def _qos_from_meta(meta: dict) -> list:

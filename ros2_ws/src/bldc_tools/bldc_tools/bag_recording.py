@@ -5,8 +5,8 @@ Bag -> Recording (`load_bag`, registered for `.mcap` with recording.register_rea
 (t s, va vb V, ia ib A, theta_e rad, omega rpm), `r` (rpm) from `/bldc/speed_ref` held between
 messages, and one column `omega_<name>` (rpm) per `/bldc/estimate/<name>` topic: each estimate is
 placed on the sample whose stamp it carries and held until the next one. Leading rows before the
-estimators' decimation phase are dropped, so taking every 10th row (bldc eval's 100 Hz) gives exactly
-the samples the live estimators used.
+decimation phase of the first estimate are dropped, so bldc eval's 100 Hz decimation (the nodes'
+estimator.Decimator) picks exactly the samples the live estimators used.
 
 CSV -> bag (`import_csv`): each 100 Hz CSV row becomes `repeat` identical 1 kHz samples stamped
 t, t + 1 ms, ..., so the stream looks like a drive's and the estimator nodes, at their default
@@ -116,9 +116,9 @@ def load_bag(path) -> Recording:
     ts = float(np.median(np.diff(cols["t"]))) if len(stamp) > 1 else math.nan
     if phases and math.isfinite(ts) and ts < 0.9 * TS_ESTIMATOR_S:
         step = int(round(TS_ESTIMATOR_S / ts))
-        allpos = np.concatenate(phases)
-        if allpos.size:
-            trimmed = int(np.bincount(allpos % step, minlength=step).argmax())
+        firsts = [int(p.min()) for p in phases if p.size]
+        if firsts:  # start on the decimation phase of the first estimate (the estimators lock on their first sample)
+            trimmed = min(firsts) % step
             cols = {k: v[trimmed:] for k, v in cols.items()}
     rec_meta = {"source": str(path), "format": "mcap", "t0_ns": origin, "samples": len(stamp),
                 "duplicate_samples": duplicates, "unmatched_estimates": unmatched, "trimmed_rows": trimmed,
@@ -246,3 +246,6 @@ def _twist_bytes(ns: int, name: str, omega_rad_s: float, variance: float = -1.0)
 
 def now_iso() -> str:
     return datetime.now(timezone.utc).isoformat(timespec="seconds")
+
+
+register()  # importing this module is enough for load_recording / bldc eval to read .mcap

@@ -38,6 +38,11 @@ def register(sub, bench):
     tf.add_argument("--grid-ms", default="0,10,20,30,40,50,60,80,100,120,150,200")
     tf.set_defaults(func=cmd_tune_filter)
 
+    sh = icsub.add_parser("ship", help="install a trained checkpoint as the shipped one (+ its ONNX twin)")
+    sh.add_argument("checkpoint")
+    sh.add_argument("--kind", choices=("low", "high"), required=True)
+    sh.set_defaults(func=cmd_ship)
+
     b = bench.add_parser("icl", help="per-step inference latency of the streaming estimator")
     b.add_argument("--checkpoint", help="default: the shipped low-speed checkpoint")
     b.add_argument("--steps", type=int, default=3000)
@@ -105,6 +110,21 @@ def cmd_tune_filter(args):
     print(json.dumps({"checkpoint": str(args.checkpoint), "output_tau_s": best,
                       "rmse_rpm_by_tau_ms": {round(k * 1000): round(v, 2) for k, v in table.items()}}))
     return 0
+
+
+def cmd_ship(args):
+    import shutil
+
+    from .stream import CHECKPOINTS, export_onnx, onnx_path_for
+
+    dest = Path(__file__).parent / "checkpoints" / CHECKPOINTS[args.kind]
+    shutil.copyfile(args.checkpoint, dest)
+    for old in dest.parent.glob(f"{dest.stem}-*.onnx"):
+        old.unlink()
+    twin = onnx_path_for(dest)
+    err = export_onnx(dest, twin)
+    print(json.dumps({"shipped": str(dest), "onnx": str(twin), "max_abs_diff_vs_torch": err}))
+    return 0 if err <= 1e-5 else 1
 
 
 def cmd_export(args):

@@ -208,8 +208,12 @@ def export_onnx(checkpoint, out) -> float:
     for blk in model.blocks:
         blk.attn.fused = False  # explicit attention: a third fewer ONNX nodes, same numbers
     # static shape (one window): ORT folds the shape arithmetic away, ~40 % faster per call
-    torch.onnx.export(model, (x[:1],), str(out), input_names=["x"], output_names=["y"], opset_version=17,
-                      dynamo=False)
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # tracer notes on the constant scale / mask slices: intended
+        torch.onnx.export(model, (x[:1],), str(out), input_names=["x"], output_names=["y"], opset_version=17,
+                          dynamo=False)
     sess = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"])
     with torch.inference_mode():
         ref = model(x).numpy()

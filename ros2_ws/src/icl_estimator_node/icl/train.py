@@ -44,6 +44,7 @@ class TrainConfig:
     weight_decay: float = 0.01
     fb_noise_rpm: float = 30.0
     fb_bias_rpm: float = 20.0
+    fb_alias_prob: float = 0.0  # share of teacher-forced windows whose feedback sits one alias branch off
     rollout_from: int = 6000
     rollout_every: int = 2000
     rollout_trajectories: int = 1000
@@ -116,6 +117,10 @@ def load_checkpoint(path):
     model.load_state_dict(ck["state_dict"])
     model.eval()
     return model, Normalisation(**ck["normalisation"]), ck
+
+
+def mcfg_pole_pairs(norm: Normalisation) -> int:
+    return norm.demodulate_pole_pairs or 7
 
 
 def _lr(cfg, step):
@@ -192,6 +197,10 @@ def train(cfg: TrainConfig, out_path, resume=None, log=print):
         parts = [sig[s][ii[:, None], win] for s in SIGNALS]
         fb = truth_prev[ii[:, None], win].copy()
         fb += rng.normal(0, 1, (b, 1)) * cfg.fb_bias_rpm + rng.normal(0, 1, (b, c)) * rng.uniform(0, cfg.fb_noise_rpm, (b, 1))
+        if cfg.fb_alias_prob > 0:  # above the alias limit a wrong branch looks right to the phase: learn to leave it
+            branch = 60.0 / (mcfg_pole_pairs(norm) * norm.ts_s)
+            off = (rng.random(b) < cfg.fb_alias_prob) * rng.choice([-1.0, 1.0], b) * branch
+            fb += off[:, None]
         if nb_roll:
             fb[:nb_roll] = fb_roll[ri[:, None], win[:nb_roll]]
         fb[win < c - 1] = 0.0  # history before the start is the zero padding, as at inference

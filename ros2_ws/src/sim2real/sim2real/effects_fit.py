@@ -26,7 +26,9 @@ bldc_sim.simulate; tests/test_diagnosis.py checks the recovered values against t
                     regressor we psi (d axis), coefficient tan(delta) (psi takes the cos part)
   coulomb_friction  Tc tanh(w / 0.5 rad/s) in the torque balance
   viscous_friction  B w
-  cogging           Tcog sin(P theta_m + phi) with P = cogging_periods; P theta_m = (P / p) theta_e
+  cogging           Tcog sin(P theta_m + phi) with P = cogging_periods; P theta_m = (P / p) theta_e; plus two
+                    columns for the speed loop's current ripple at the cogging frequency, which the
+                    100 Hz iq snapshots alias (without them the fitted phase is wrong)
   parameter_mismatch the calibration itself (Rs, Ls, psi, J against the nominal values)
 
 Nuisance "current-loop noise reaction" (off unless the data asks for it): a drive whose current loop
@@ -56,11 +58,19 @@ EFX = Effects()
 ELECTRICAL = ("dead_time", "current_offset", "current_gain", "input_delay", "angle_offset")
 MECHANICAL = ("coulomb_friction", "viscous_friction", "cogging")
 CANDIDATES = ("parameter_mismatch",) + ELECTRICAL + MECHANICAL
+#: flexible "anything structured" bases, one per channel: the yardstick for how much of the structured
+#: residual an effect explains (not candidates)
+GENERIC_EL, GENERIC_ME = "generic_current", "generic_speed"
+EL_ALL = ELECTRICAL + (GENERIC_EL,)
+ME_ALL = MECHANICAL + (GENERIC_ME,)
+#: resolution floors of the robust scales (a noise-free simulator must not make them zero)
+SCALE_FLOOR_EL_V = 1e-3
+SCALE_FLOOR_ME_RAD_S = 1e-3
 CHANNEL = {**{e: "current" for e in ELECTRICAL}, **{e: "speed" for e in MECHANICAL},
            "parameter_mismatch": "both", "none": "both"}
 #: free parameters each effect adds (for the information criterion)
 N_PARAMS = {"dead_time": 2, "current_offset": 2, "current_gain": 1, "input_delay": 1, "angle_offset": 1,
-            "coulomb_friction": 1, "viscous_friction": 1, "cogging": 2}
+            "coulomb_friction": 1, "viscous_friction": 1, "cogging": 4}
 DEAD_TIME_BANDS = (0.02, 0.05, 0.1, 0.2, 0.5)
 DELAY_MAX_S = 2e-3
 WINDOW = 10          # samples per torque-balance window (0.1 s at 100 Hz)
@@ -94,7 +104,26 @@ def electrical_columns(s: Signals, effect: str, rs: float, ls: float, psi: float
         return [(s.we * psi).astype(complex)]
     if effect == "input_delay":
         return []  # a rotation of the voltage, see _y_el
+    if effect == GENERIC_EL:
+        return generic_electrical(s)
     raise KeyError(effect)
+
+
+def generic_electrical(s: Signals):
+    """Smooth functions of speed and current and the low harmonics of the electrical angle, each with a
+    complex coefficient (column and j * column), less the columns the calibration already has
+    (j we is psi, we iq and we id are Ls)."""
+    wn = s.we / 300.0
+    iq = s.i.imag
+    sg = np.tanh(iq / 0.05)
+    e1, e2, e6 = np.exp(-1j * s.theta), np.exp(-2j * s.theta), np.exp(6j * s.theta)
+    full = [wn ** 2, wn ** 3, sg, iq * np.abs(iq), wn * sg, e1, e2, np.conj(e2), e1 * wn,
+            sg * e6, sg * np.conj(e6), np.conj(s.i) * e2]
+    out = [wn.astype(complex)]          # d axis only: j we is the back-EMF
+    for c in full:
+        c = np.asarray(c, complex)
+        out += [c, 1j * c]
+    return out
 
 
 def base_columns(s: Signals):
@@ -125,6 +154,7 @@ def _y_el(s: Signals, td: float):
 class MechWindows:
     k: np.ndarray        # window start samples
     dW: np.ndarray       # w_bar[k+N] - w_bar[k]  (rad/s)
+    settled: np.ndarray  # no current step inside the window (where the gap is measured)
     I: dict              # name -> window integral (kernel-weighted) of iq, w, tanh(w/b), sin/cos(P theta_m)
     j_guess: float = NOMINAL.j_total_kgm2
 
@@ -145,7 +175,9 @@ def mech_windows(s: Signals, n_win: int = WINDOW, m: int = SUBSTEPS, cogging_per
     th_q = s.theta_u[:-1, None] + s.we[:-1, None] * ts * tau + a[:, None] * tau ** 2
     harm = cogging_periods / p
     quant = {"iq": iq_q, "w": w_q, "tanh": np.tanh(w_q / coulomb_band),
-             "sin": np.sin(harm * th_q), "cos": np.cos(harm * th_q)}
+             "sin": np.sin(harm * th_q), "cos": np.cos(harm * th_q),
+             # for the generic basis only
+             "w2": w_q * np.abs(w_q) / 40.0, "sin1": np.sin(th_q), "cos1": np.cos(th_q), "iqabs": np.abs(iq_q)}
     dt = ts / m
     k = np.arange(0, n - n_win - 1)
     ok = np.ones(len(k), bool)
@@ -154,6 +186,12 @@ def mech_windows(s: Signals, n_win: int = WINDOW, m: int = SUBSTEPS, cogging_per
         cb = np.r_[0, np.cumsum(bad)]
         ok = (cb[k + n_win + 2] - cb[k]) == 0
     k = k[ok]
+    # the speed loop answers the cogging ripple with a current ripple at the cogging frequency; the
+    # 100 Hz snapshots of iq alias it, and their interpolation integrates it wrongly: two sample-based
+    # columns (the snapshots' share of that ripple, interpolated like iq) absorb it
+    for name, f in (("rip_s", np.sin), ("rip_c", np.cos)):
+        x = f(harm * s.theta) / np.maximum(np.abs(s.we), 20.0)
+        quant[name] = x[:-1, None] + (x[1:] - x[:-1])[:, None] * tau
     out = {}
     for name, q in quant.items():
         i0 = q.sum(1) * dt
@@ -162,7 +200,9 @@ def mech_windows(s: Signals, n_win: int = WINDOW, m: int = SUBSTEPS, cogging_per
         mid = c0[k + n_win] - c0[k + 1]         # intervals k+1 .. k+N-1
         out[name] = iup[k] + mid + (i0[k + n_win] - iup[k + n_win])
     dW = w_bar[k + n_win] - w_bar[k]
-    return MechWindows(k, dW, out)
+    cj = np.r_[0, np.cumsum(s.jump)]
+    settled = (cj[k + n_win + 1] - cj[k]) == 0
+    return MechWindows(k, dW, settled, out)
 
 
 def mech_columns(mw: MechWindows, effect: str):
@@ -171,7 +211,9 @@ def mech_columns(mw: MechWindows, effect: str):
     if effect == "viscous_friction":
         return [mw.I["w"]]
     if effect == "cogging":
-        return [mw.I["sin"], mw.I["cos"]]
+        return [mw.I["sin"], mw.I["cos"], mw.I["rip_s"], mw.I["rip_c"]]
+    if effect == GENERIC_ME:
+        return [mw.I[k] for k in ("w", "tanh", "w2", "sin", "cos", "rip_s", "rip_c", "sin1", "cos1")]
     raise KeyError(effect)
 
 
@@ -191,6 +233,10 @@ class Model:
     coef: dict = field(default_factory=dict)       # effect -> list of raw coefficients
     band: float = DEAD_TIME_BANDS[0]
     td: float = 0.0
+    scale_el: float = float("nan")   # robust scale of the fit (V per component)
+    scale_me: float = float("nan")   # (rad/s, impulse / nominal J)
+    loss_el: float = float("nan")    # summed Huber loss at the problem's scale
+    loss_me: float = float("nan")
 
     def physical(self) -> dict:
         """The fitted effects in the simulator's units (bldc_sim.effects.Effects fields)."""
@@ -239,6 +285,8 @@ class Residuals:
     e_w: list            # speed residual per window (rpm)
     win: list            # MechWindows per recording
     e_i_ab: list         # equivalent current residual turned to the stationary frame
+    settled: list        # per recording: settled samples (electrical)
+    settled_w: list      # per recording: settled windows (mechanical)
     rss_el: float
     rss_me: float
     n_el: int
@@ -252,6 +300,47 @@ def _lstsq(A, y):
     return x
 
 
+HUBER_C = 1.345
+
+
+def huber_rho(r, scale):
+    """Huber loss of residual magnitudes r at the given scale (quadratic inside c*scale)."""
+    a = np.abs(r) / scale
+    return np.where(a <= HUBER_C, 0.5 * a ** 2, HUBER_C * a - 0.5 * HUBER_C ** 2)
+
+
+def robust_scale(r, complex_pairs: bool = False):
+    """Scale from the median: sigma of a real residual, per-component sigma of a complex one."""
+    r = np.asarray(r)
+    if complex_pairs:
+        return float(np.sqrt(np.median(np.abs(r) ** 2) / (2 * np.log(2.0)))) + 1e-12
+    return 1.4826 * float(np.median(np.abs(r))) + 1e-12
+
+
+def robust_solve(A, y, scale=None, pair: int | None = None, iters: int = 8):
+    """Huber M-estimate by iteratively reweighted least squares. pair=n: rows i and n+i are the d and
+    q parts of one sample (one weight). scale=None: re-estimated from the median each iteration.
+    Returns x, the residual magnitudes per sample, the scale used and the summed loss."""
+    x = _lstsq(A, y)
+    for _ in range(iters):
+        r = y - A @ x
+        mag = np.hypot(r[:pair], r[pair:]) if pair else np.abs(r)
+        sc = scale if scale is not None else robust_scale(r[:pair] + 1j * r[pair:] if pair else r, bool(pair))
+        w = np.minimum(1.0, HUBER_C * sc / np.maximum(mag, 1e-15))
+        if pair:
+            w = np.r_[w, w]
+        sw = np.sqrt(w)
+        x_new = _lstsq(A * sw[:, None], y * sw)
+        if np.allclose(x_new, x, rtol=1e-6, atol=1e-12):
+            x = x_new
+            break
+        x = x_new
+    r = y - A @ x
+    mag = np.hypot(r[:pair], r[pair:]) if pair else np.abs(r)
+    sc = scale if scale is not None else robust_scale(r[:pair] + 1j * r[pair:] if pair else r, bool(pair))
+    return x, mag, sc, float(huber_rho(mag, sc).sum())
+
+
 class Problem:
     """Fitting recordings with their cached regressors."""
 
@@ -259,6 +348,18 @@ class Problem:
         self.sigs = list(sigs)
         self.noise = noise
         self.mw = [mech_windows(s) for s in self.sigs]
+        self.scale_el = None   # robust scales fixed by the baseline fit (set_scales); None = re-estimate
+        self.scale_me = None
+        self.z_ref = None      # (Rs, Ls) turning every model's voltage residual into current (the baseline's)
+
+    def set_scales(self):
+        """Fix the robust scales at the calibrated baseline's, so every candidate's loss is comparable."""
+        self.scale_el = self.scale_me = None
+        m = self.fit(())
+        self.z_ref = (m.rs, m.ls)
+        self.scale_el = max(m.scale_el, SCALE_FLOOR_EL_V)
+        self.scale_me = max(m.scale_me, SCALE_FLOOR_ME_RAD_S)
+        return m
 
     # --- electrical -----------------------------------------------------------------------------
     def _el_design(self, effects, rs, ls, psi, band, td, frozen: Model | None):
@@ -269,7 +370,7 @@ class Problem:
             cols = base_columns(s) + (noise_columns(s) if self.noise else [])
             eff_cols = []
             for e in effects:
-                if e in ELECTRICAL:
+                if e in EL_ALL:
                     ce = electrical_columns(s, e, rs, ls, psi, band)
                     if frozen is not None and e in frozen.coef and e != "input_delay":
                         y = y - sum(c * float(x) for c, x in zip(ce, frozen.coef[e]))
@@ -283,13 +384,13 @@ class Problem:
     def _el_solve(self, effects, frozen, band, td, ref):
         rs, ls, psi = ref
         A, y = self._el_design(effects, rs, ls, psi, band, td, frozen)
-        x = _lstsq(A, y)
-        r = y - A @ x
-        return x, float(r @ r)
+        x, _, sc, loss = robust_solve(A, y, self.scale_el, pair=len(y) // 2)
+        self._last_scale_el = sc
+        return x, loss
 
     def fit_electrical(self, m: Model, frozen: Model | None = None):
         """Base (+ nuisance) and the electrical effects of m.effects (or frozen ones)."""
-        el = [e for e in m.effects if e in ELECTRICAL]
+        el = [e for e in m.effects if e in EL_ALL]
         free = [e for e in el if frozen is None or e not in frozen.coef]
         bands = DEAD_TIME_BANDS if "dead_time" in free else ((frozen.band if frozen else m.band),)
         delay_free = "input_delay" in free
@@ -315,6 +416,8 @@ class Problem:
             if best is None or rss < best[1]:
                 best = (x, rss, band, td)
         x, rss, band, td = best
+        m.loss_el = rss
+        m.scale_el = self._last_scale_el if self.scale_el is None else self.scale_el
         m.rs, m.ls, m.psi = float(x[0]), float(x[1]), float(x[2])
         o = 3
         if self.noise:
@@ -341,7 +444,7 @@ class Problem:
             c = (1j * s.we * s.v)[s.valid]
             cols.append(np.r_[c.real, c.imag])
         A = np.c_[A, np.concatenate(cols)]
-        x = _lstsq(A, y)
+        x, *_ = robust_solve(A, y, self.scale_el, pair=len(y) // 2)
         return float(x[-1])
 
     def el_residual(self, m: Model):
@@ -354,7 +457,7 @@ class Problem:
                 nc = noise_columns(s)
                 pred = pred + m.noise_k[0] * nc[0] + m.noise_k[1] * nc[1]
             for e in m.effects:
-                if e in ELECTRICAL and e != "input_delay":
+                if e in EL_ALL and e != "input_delay":
                     for c, x in zip(electrical_columns(s, e, m.rs, m.ls, m.psi, m.band), m.coef[e]):
                         pred = pred + x * c
             r = np.where(s.valid, y - pred, np.nan + 0j)
@@ -363,7 +466,7 @@ class Problem:
 
     # --- mechanical -----------------------------------------------------------------------------
     def fit_mechanical(self, m: Model, frozen: Model | None = None, b_nom: float = NOMINAL.motor.bm_nms):
-        me = [e for e in m.effects if e in MECHANICAL]
+        me = [e for e in m.effects if e in ME_ALL]
         kt = 1.5 * self.sigs[0].pole_pairs * m.psi
         nrec = len(self.sigs)
         A_all, y_all = [], []
@@ -381,7 +484,12 @@ class Problem:
             A_all.append(np.c_[jcols, np.array(cols).T] if cols else jcols)
             y_all.append(y)
         A, y = np.concatenate(A_all), np.concatenate(y_all)
-        x = _lstsq(A, y) if len(y) else np.zeros(A.shape[1])
+        if len(y) > A.shape[1]:
+            # scale the impulse rows to speed units (rad/s) with the nominal J so the scale is readable
+            x, _, sc, loss = robust_solve(A / NOMINAL.j_total_kgm2, y / NOMINAL.j_total_kgm2, self.scale_me)
+        else:
+            x, sc, loss = np.zeros(A.shape[1]), 1.0, 0.0
+        m.scale_me, m.loss_me = sc, loss
         m.j = [float(v) if v > 0 else NOMINAL.j_total_kgm2 for v in x[:nrec]]
         o = nrec
         for e in me:
@@ -400,7 +508,7 @@ class Problem:
             j = m.j[r] if r < len(m.j) else NOMINAL.j_total_kgm2
             pred = j * mw.dW
             for e in m.effects:
-                if e in MECHANICAL:
+                if e in ME_ALL:
                     for c, x in zip(mech_columns(mw, e), m.coef[e]):
                         pred = pred + x * c
             res = (kt * mw.I["iq"] - b_nom * mw.I["w"] - pred) / j * RPM_PER_RAD_S
@@ -427,8 +535,9 @@ class Problem:
     def residuals(self, m: Model) -> Residuals:
         ev = self.el_residual(m)
         ei = []
+        rs, ls = self.z_ref if self.z_ref is not None else (m.rs, m.ls)
         for s, e in zip(self.sigs, ev):
-            z = m.rs + 1j * s.we * m.ls
+            z = rs + 1j * s.we * ls
             ei.append(-e / z)
         ew = self.me_residual(m)
         eab = [e * np.exp(1j * s.theta) for s, e in zip(self.sigs, ei)]
@@ -436,18 +545,29 @@ class Problem:
         rss_el = float(sum(np.nansum(np.abs(e) ** 2) for e in ev))
         n_me = int(sum(len(e) for e in ew))
         rss_me = float(sum(np.sum(e ** 2) for e in ew))
-        return Residuals(ev, ei, ew, self.mw, eab, rss_el, rss_me, n_el, n_me)
+        return Residuals(ev, ei, ew, self.mw, eab, [s.settled for s in self.sigs], [w.settled for w in self.mw], rss_el, rss_me, n_el, n_me)
 
 
 def gap_of(res: Residuals) -> dict:
-    """RMS gaps: equivalent current (A; |e|, d, q, alpha, beta), voltage (V) and speed (rpm)."""
-    ei = np.concatenate([e[np.isfinite(e.real)] for e in res.e_i]) if res.e_i else np.zeros(0, complex)
-    ev = np.concatenate([e[np.isfinite(e.real)] for e in res.e_v]) if res.e_v else np.zeros(0, complex)
-    eab = np.concatenate([e[np.isfinite(e.real)] for e in res.e_i_ab]) if res.e_i_ab else np.zeros(0, complex)
-    ew = np.concatenate(res.e_w) if res.e_w else np.zeros(0)
+    """Gaps of a model on its recordings: RMS over the settled samples / windows (not next to a current
+    step, where the 100 Hz snapshots of voltage and current belong to different states); `*_all`: RMS
+    over every used sample (steps included). Current: the equivalent current residual
+    -e_v / (Rs + j we Ls), |.| and per component in the encoder dq frame and the stationary frame;
+    voltage: the equation residual; speed: the torque balance over 0.1 s windows, in rpm."""
+    def cat(lst, masks=None):
+        if not lst:
+            return np.zeros(0, complex)
+        if masks is None:
+            return np.concatenate([e[np.isfinite(e.real)] for e in lst])
+        return np.concatenate([e[m & np.isfinite(e.real)] for e, m in zip(lst, masks)])
+    ei, ev, eab = cat(res.e_i, res.settled), cat(res.e_v, res.settled), cat(res.e_i_ab, res.settled)
+    ew = np.concatenate([e[m] for e, m in zip(res.e_w, res.settled_w)]) if res.e_w else np.zeros(0)
+    ei_all = cat(res.e_i)
+    ew_all = np.concatenate(res.e_w) if res.e_w else np.zeros(0)
 
     def rms(x):
-        return float(np.sqrt(np.mean(x ** 2))) if len(x) else float("nan")
-    return {"current_a": rms(np.abs(ei)), "id_a": rms(ei.real), "iq_a": rms(ei.imag),
-            "ialpha_a": rms(eab.real), "ibeta_a": rms(eab.imag),
-            "voltage_v": rms(np.abs(ev)), "speed_rpm": rms(ew), "n_samples": int(len(ei)), "n_windows": int(len(ew))}
+        return float(np.sqrt(np.mean(np.abs(x) ** 2))) if len(x) else float("nan")
+    return {"current_a": rms(ei), "speed_rpm": rms(ew), "voltage_v": rms(ev),
+            "id_a": rms(ei.real), "iq_a": rms(ei.imag), "ialpha_a": rms(eab.real), "ibeta_a": rms(eab.imag),
+            "current_all_a": rms(ei_all), "speed_all_rpm": rms(ew_all),
+            "n_samples": int(len(ei)), "n_windows": int(len(ew))}

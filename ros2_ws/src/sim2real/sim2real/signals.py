@@ -25,6 +25,7 @@ from bldc_core.units import RAD_S_PER_RPM
 #: Half a PWM period: the mean lead of the applied over the logged rotor-frame voltage (see above).
 TD0_S = float(SimParams().current_pi.ts_s) / 2.0
 POLE_PAIRS = SimParams().motor.pole_pairs
+JUMP_MIN_A = 0.1
 
 
 @dataclass
@@ -40,7 +41,9 @@ class Signals:
     v_ab: np.ndarray
     i: np.ndarray            # rotor (encoder) frame current
     v: np.ndarray            # rotor-frame voltage, turned forward by we * TD0
-    valid: np.ndarray        # samples used for fitting and the gap
+    valid: np.ndarray        # samples used for fitting
+    settled: np.ndarray      # valid and not next to a current step: where the gap is measured
+    jump: np.ndarray         # interval k -> k+1 holds a current step (len n-1)
     idle: np.ndarray
     event: np.ndarray        # drive events (alignment, trip)
     pole_pairs: int = POLE_PAIRS
@@ -103,5 +106,13 @@ def prepare(rec, pole_pairs: int = POLE_PAIRS, td0_s: float = TD0_S) -> Signals:
             event[s:s + ln] = True
     event = _dilate(event, 2)
     valid = ~idle & ~event
+    # current steps: the reference changed inside the interval, so the two snapshots belong to
+    # different states and no quasi-static 100 Hz model explains the samples at either end
+    di = np.abs(np.diff(i))
+    dv = di[valid[1:] & valid[:-1]] if n > 1 else di
+    med = float(np.median(dv)) if dv.size else 0.0
+    thr = max(JUMP_MIN_A, med + 6 * 1.4826 * float(np.median(np.abs(dv - med))) if dv.size else JUMP_MIN_A)
+    jump = di > thr
+    settled = valid & ~np.r_[False, jump] & ~np.r_[jump, False]
     return Signals(getattr(rec, "name", "recording"), ts, t, th, th_u, we, w_enc, i_ab, v_ab, i, v, valid,
-                   idle, event, pole_pairs)
+                   settled, jump, idle, event, pole_pairs, meta={"jump_threshold_a": thr})

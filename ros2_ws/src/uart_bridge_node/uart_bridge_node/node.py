@@ -69,7 +69,7 @@ class UartBridgeNode(Node):
             self.session.start_thread()
 
     def _on_samples(self, stamps_ns, values):  # the session's I/O thread
-        if not self.context.ok():  # Ctrl-C: rclpy is shutting down, the session is still stopping the motor
+        if not self.context.ok():
             return
         frame = self.opt["frame_id"]
         for t, row in zip(stamps_ns.tolist(), values):
@@ -100,20 +100,10 @@ class UartBridgeNode(Node):
     def _diagnostics(self):
         from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 
-        s = self.session.stats()
-        new_err = s["errors"] - self._last.get("errors", 0)
-        new_miss = s["missing_samples"] - self._last.get("missing_samples", 0)
-        self._last = s
-        st = DiagnosticStatus(name="uart_bridge_node: link", hardware_id=s["port"])
-        if s["fault_latched"] or s["state"] != "streaming":
-            st.level = DiagnosticStatus.ERROR
-            st.message = (f"board fault {','.join(s['fault_latched'])}" if s["fault_latched"]
-                          else f"link {s['state']}: {s['error'] or 'connecting'}")
-        elif new_err or new_miss:
-            st.level, st.message = DiagnosticStatus.WARN, f"{new_err} frame errors, {new_miss} samples missing"
-        else:
-            st.level, st.message = DiagnosticStatus.OK, f"streaming {s['sample_rate_hz']:g} Hz"
-        st.values = [KeyValue(key=k, value=str(v)) for k, v in s.items()]
+        level, text, self._last = self.session.health(self._last)
+        st = DiagnosticStatus(name="uart_bridge_node: link", hardware_id=self._last["port"], message=text,
+                              level=(DiagnosticStatus.OK, DiagnosticStatus.WARN, DiagnosticStatus.ERROR)[level])
+        st.values = [KeyValue(key=k, value=str(v)) for k, v in self._last.items()]
         arr = DiagnosticArray(status=[st])
         arr.header.stamp = self.get_clock().now().to_msg()
         self.diag_pub.publish(arr)
@@ -131,8 +121,7 @@ class UartBridgeNode(Node):
 
 
 def main(args=None) -> int:
-    """Like bldc_core.estimator_node.run, but Ctrl-C / SIGTERM first stop the motor and the datalog
-    (while rclpy still publishes the last samples), then shut rclpy down."""
+    """Ctrl-C / SIGTERM first stop the motor and the datalog (rclpy still publishes the last samples)."""
     import logging
     import signal
 

@@ -142,24 +142,21 @@ def _raw_of(values: np.ndarray, sc: Scaling) -> np.ndarray:
     return q.astype(np.int16)
 
 
-def match(sent_raw: np.ndarray, pub_raw: np.ndarray, intact=None, due=None, stamps=None, window_ns=250_000_000):
-    """Greedy in-order matching of published rows to sent rows by exact value. Returns the index into
-    sent, -1 for a row that was never sent, -2 for a row found only before the previous match. Equal
-    values (a motor at rest) are told apart by time: with `due`/`stamps`, a candidate must be
-    scheduled within `window_ns` of the stamp minus the median stamp offset; intact rows are preferred."""
+def match(sent_raw: np.ndarray, pub_raw: np.ndarray, intact=None):
+    """In-order matching of published rows to sent rows by exact value: each published row takes the
+    first equal sent row after the previous match (the subsequence test: it never misses an in-order
+    match). Returns the index into sent, -1 for a row never sent, -2 for a row equal only to rows at or
+    before the previous match (out of order / duplicate). Then, where equal values repeat (a motor at
+    rest), a match on a damaged row moves to an intact equal row between its neighbours if there is one."""
     intact = np.ones(sent_raw.shape[0], bool) if intact is None else intact
     where = {}
     for i, row in enumerate(sent_raw):
         where.setdefault(row.tobytes(), []).append(i)
     out = np.empty(pub_raw.shape[0], dtype=np.int64)
-    bias = None
-    if due is not None:  # median stamp offset from the rows whose value occurs once
-        uniq = [(j, idx[0]) for j, row in enumerate(pub_raw) if len(idx := where.get(row.tobytes(), [])) == 1]
-        if uniq:
-            bias = float(np.median([stamps[j] - due[i] for j, i in uniq]))
+    keys = [row.tobytes() for row in pub_raw]
     ptr = -1
-    for j, row in enumerate(pub_raw):
-        idx = where.get(row.tobytes())
+    for j, key in enumerate(keys):
+        idx = where.get(key)
         if not idx:
             out[j] = -1
             continue
@@ -167,12 +164,18 @@ def match(sent_raw: np.ndarray, pub_raw: np.ndarray, intact=None, due=None, stam
         if k >= len(idx):
             out[j] = -2
             continue
-        cands = idx[k:k + 4000]
-        if bias is not None:
-            near = [i for i in cands if abs(stamps[j] - bias - due[i]) < window_ns]
-            cands = near or cands
-        best = next((i for i in cands if intact[i]), cands[0])
-        ptr = out[j] = best
+        ptr = out[j] = idx[k]
+    ok = np.flatnonzero(out >= 0)
+    for n, j in enumerate(ok):
+        if intact[out[j]]:
+            continue
+        lo = out[ok[n - 1]] if n else -1
+        hi = out[ok[n + 1]] if n + 1 < ok.size else sent_raw.shape[0]
+        idx = where[keys[j]]
+        for i in idx[bisect.bisect_right(idx, lo):bisect.bisect_left(idx, hi)]:
+            if intact[i]:
+                out[j] = i
+                break
     return out
 
 
@@ -191,7 +194,7 @@ def analyse(name, emu_rec, sub_rec, bridge_stats) -> dict:
     status, raw, tick, due = emu["status"], emu["raw"], emu["tick"], emu["due_ns"]
     transmitted = np.isin(status, (0, 1, 2))  # intact, corrupted, dropped on the wire
     pos, stamps, recv = sub["positions"], sub["stamps"], sub["recv_ns"]
-    m = match(raw, _raw_of(pos, Scaling()), status == 0, due, stamps)
+    m = match(raw, _raw_of(pos, Scaling()), status == 0)
     ok = m >= 0
     from_bad = ok & (status[np.where(ok, m, 0)] != 0)  # a sample of a damaged/unsent packet
     corrupt = int(np.sum(m == -1) + np.sum(from_bad))
@@ -204,6 +207,8 @@ def analyse(name, emu_rec, sub_rec, bridge_stats) -> dict:
     med = float(np.median(err_ms)) if err_ms.size else float("nan")
     dev = np.abs(err_ms - med)
     q = (lambda x, p: round(float(np.percentile(x, p)), 3) if x.size else None)
+    late_ms = (emu["gen_ns"][m[good]] - due[m[good]]) / 1e6  # the emulator computed the sample this late
+    on_time = late_ms < 2.0
     res = {
         "scenario": name,
         "sent": int(transmitted.sum()),
@@ -221,7 +226,10 @@ def analyse(name, emu_rec, sub_rec, bridge_stats) -> dict:
                                                 "link_losses", "port_errors", "faults_latched")},
         "missing_true": span - int(good.sum()),
         "stamp_error_ms": {"median": round(med, 3), "p99_abs_dev": q(dev, 99), "max_abs_dev": q(dev, 100),
+                           "on_time_fraction": round(float(on_time.mean()), 4) if on_time.size else None,
+                           "on_time_p99_abs_dev": q(dev[on_time], 99), "on_time_max_abs_dev": q(dev[on_time], 100),
                            "bridge_bound_ms_at_end": st.get("stamp_bound_ms")},
+        "emulator_late_ms": {"p50": q(late_ms, 50), "p99": q(late_ms, 99), "max": q(late_ms, 100)},
         "clock_drift_ppm_estimated": st.get("clock_drift_ppm"),
     }
     inj = emu_j["injected"]

@@ -7,9 +7,11 @@ non-negative part (scheduling, the machine's stalls). So the least-delayed packe
 
     arrival_min(tick) = t0 + tick * P * (1 + drift)
 
-`ClockSync` keeps, per block of `block_s`, the packet with the smallest (arrival - tick * P), fits a
-line through those minima over the last `window_s` (dropping blocks whose minimum sits far above the
-line: a whole block of late packets), and maps ticks with it. Stamps therefore estimate
+`ClockSync` keeps, per block of `block_s`, the packet with the smallest (arrival - tick * P) and puts
+a line *below* those minima over the last `window_s`: among the edges of their lower convex hull
+(slopes clamped to +-max_drift_ppm) the one with the smallest total gap to all minima. A block whose
+packets were all late (a stalled host, a starved emulator) lies above the line and cannot pull it.
+Ticks are mapped with that line. Stamps therefore estimate
 *sample instant + d_min*; d_min itself is unobservable one way (it is ~ the packet fill time plus
 transfer, documented in docs/uart_protocol.md).
 
@@ -24,7 +26,6 @@ residual of the block minima around the fit (`bound_ns()`); the bench measures t
 
 from __future__ import annotations
 
-import math
 from collections import deque
 
 import numpy as np
@@ -85,28 +86,19 @@ class ClockSync:
         xs = np.array([p[0] for p in self.blocks], dtype=np.float64)
         ys = np.array([p[1] for p in self.blocks], dtype=np.float64)
         if xs.size < 3 or xs[-1] - xs[0] < self.min_span_ticks:  # too short for a drift: offset only
-            r = ys - self.b * xs
-            self.a = float(r.min())
-            near = r[r <= self.a + 2e5]  # blocks whose minimum is late as a whole do not count
-            self.spread_ns = float(near.max() - self.a)
-            return
-        keep = np.ones(xs.size, dtype=bool)
-        for _ in range(2):
-            b, a = np.polyfit(xs[keep], ys[keep], 1)
-            res = ys - (a + b * xs)
-            mad = float(np.median(np.abs(res[keep] - np.median(res[keep])))) if keep.sum() > 2 else 0.0
-            keep = res <= max(4.0 * 1.4826 * mad, 2e5)  # late blocks (> 0.2 ms or 4 sigma above) out
-            if keep.sum() < 3:
-                keep[:] = True
-                break
-        b, a = np.polyfit(xs[keep], ys[keep], 1)
-        if abs(b) > self.max_drift:  # not a clock: the board (or its emulator) is falling behind; keep the limit
-            b = math.copysign(self.max_drift, b)
-            a = float(np.median(ys[keep] - b * xs[keep]))
-        # the line is a lower envelope: shift it down to the lowest kept minimum
-        res = ys[keep] - (a + b * xs[keep])
-        self.a, self.b = float(a + res.min()), float(b)
-        self.spread_ns = float(res.max() - res.min())
+            slopes = np.array([self.b])
+        else:  # candidate slopes: the edges of the lower convex hull of the block minima (+ no drift)
+            hull = _lower_hull(xs, ys)
+            slopes = np.clip(np.diff(ys[hull]) / np.diff(xs[hull]), -self.max_drift, self.max_drift)
+            slopes = np.concatenate([slopes, [0.0]])
+        # a line below every block minimum, as close to all of them as possible (minimum total gap):
+        # blocks delayed as a whole sit above it and cannot pull it up
+        a = np.min(ys[None, :] - slopes[:, None] * xs[None, :], axis=1)
+        gap = ys.sum() - xs.size * a - slopes * xs.sum()
+        k = int(np.argmin(gap))
+        self.a, self.b = float(a[k]), float(slopes[k])
+        res = ys - (self.a + self.b * xs)
+        self.spread_ns = float(res[res <= 1e6].max())  # jitter of the on-time minima (late blocks excluded)
 
     def map_ns(self, ticks) -> np.ndarray:
         """Host time (float ns) of board ticks."""
@@ -152,3 +144,14 @@ class Stamper:
         self.last_tick, self.last_ns = int(ticks[-1]), int(out[-1])
         self.lag_ns = float(out[-1] - target[-1])
         return out
+
+
+def _lower_hull(xs, ys) -> list[int]:
+    """Indices of the lower convex hull of points sorted by x (monotone chain)."""
+    h: list[int] = []
+    for i in range(xs.size):
+        while len(h) >= 2 and ((xs[h[-1]] - xs[h[-2]]) * (ys[i] - ys[h[-2]])
+                               - (ys[h[-1]] - ys[h[-2]]) * (xs[i] - xs[h[-2]])) <= 0:
+            h.pop()
+        h.append(i)
+    return h

@@ -336,11 +336,12 @@ class PtyEmulator:
                 return True
         return False
 
-    # status of each sample the board logged (column 2 of the record)
+    # status of each sample the board logged (column 2 of the record; columns: tick, scheduled instant,
+    # status, instant the emulator actually computed it, six raw values)
     INTACT, CORRUPT, DROPPED, STALLED, OFFLINE, OVERFLOW = range(6)
 
     def _emit(self, pkt: bytes, samples, now):
-        """Send one packet through the fault injector; `samples` = the (tick, due_ns, raw) it carries."""
+        """Send one packet through the fault injector; `samples` = the (tick, due_ns, gen_ns, raw) it carries."""
         t_rel = None if self.stream_t0 is None else now - self.stream_t0
         faults_on = t_rel is not None and t_rel >= self.plan.delay_s
         p = self.plan
@@ -370,8 +371,8 @@ class PtyEmulator:
                 self.inj["garbage_bytes"] += len(junk)
                 data[:0] = junk
             self.pending += data
-        for tick, due, raw in samples:
-            self.sent_log.append((tick, due, status, *raw))
+        for tick, due, gen, raw in samples:
+            self.sent_log.append((tick, due, status, gen, *raw))
 
     def _flush(self):
         if self.master is None or not self.pending:
@@ -422,7 +423,9 @@ class PtyEmulator:
         self._fault = [0] * len(p.board_faults)
         self._open_pty()
         print(f"ready {self.link_path} -> {os.ttyname(self.slave)}", flush=True)
-        pacer = CatchUpPacer(self.period_s, 1.0, max_lag_s=1.0)
+        # a real board is never late; an emulator starved of CPU is: beyond 0.25 s it drops the backlog
+        # (counted as skipped_samples, the board counter runs on) instead of sending stale samples
+        pacer = CatchUpPacer(self.period_s, 1.0, max_lag_s=0.25)
         pacer.start()
         mono0, real0 = pacer.t0, time.time_ns()
         t_end = mono0 + duration_s if duration_s > 0 else math.inf
@@ -431,6 +434,12 @@ class PtyEmulator:
             if self.stream_t0 is None and b.layout is not None:
                 self.stream_t0 = now
                 self.stream_t0_wall = time.time_ns()
+                # re-anchor the schedule when the datalog starts: whatever start-up lag the emulator
+                # process had is not part of the board's clock
+                b.skip(max(0, pacer.due() - 1))
+                pacer = CatchUpPacer(self.period_s, 1.0, max_lag_s=0.25)
+                pacer.start()
+                mono0, real0 = pacer.t0, time.time_ns()
             if self.stream_t0 is not None:
                 self._schedules(now - self.stream_t0, now)
             skipped = pacer.skipped
@@ -438,12 +447,12 @@ class PtyEmulator:
             if pacer.skipped != skipped:  # the emulator fell > 1 s behind: the board's counter runs on
                 b.skip(pacer.skipped - skipped)
                 self.inj["skipped_samples"] = self.inj.get("skipped_samples", 0) + pacer.skipped - skipped
-            for _ in range(due):
+            for _ in range(min(due, 20)):  # bounded: the UART is serviced at least every ~20 samples
                 due_ns = real0 + int(round((pacer.t0 - mono0 + pacer.sent * pacer.period) * 1e9))
                 pkt, logged = b.step(now)
                 pacer.mark_sent()
                 if logged is not None:
-                    self._pkt_samples.append((logged[0], due_ns, logged[1].tolist()))
+                    self._pkt_samples.append((logged[0], due_ns, time.time_ns(), logged[1].tolist()))
                 if pkt is not None:
                     self._emit(pkt, self._pkt_samples, now)
                     self._pkt_samples = []
@@ -471,9 +480,9 @@ class PtyEmulator:
     def save(self):
         if not self.record:
             return
-        log = np.array(self.sent_log, dtype=np.int64).reshape(-1, 9)
+        log = np.array(self.sent_log, dtype=np.int64).reshape(-1, 10)
         np.savez(self.record, tick=log[:, 0], due_ns=log[:, 1], status=log[:, 2].astype(np.int8),
-                 raw=log[:, 3:].astype(np.int16))
+                 gen_ns=log[:, 3], raw=log[:, 4:].astype(np.int16))
         with open(os.path.splitext(self.record)[0] + ".json", "w") as f:
             json.dump({"injected": self.inj, "outages": self.outages, "events": self.board.events,
                        "clipped_values": self.board.clipped, "samples_logged": int(log.shape[0]),

@@ -29,7 +29,7 @@ import threading
 import time
 from collections import deque
 from concurrent.futures import Future
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 
 import numpy as np
 
@@ -39,6 +39,8 @@ from .clock_sync import ClockSync, Stamper
 
 log = logging.getLogger("uart_link")
 RAD_S_PER_RPM = 2.0 * math.pi / 60.0
+#: MCI states in which the motor is being driven (start-up sequence included)
+RUNNING_STATES = {2, 4, 6, 16, 17, 19}
 
 
 @dataclass
@@ -163,6 +165,7 @@ class Session:
         self._hs_tries = 0
         self._ping_no = 0
         self._ping_until = 0.0
+        self._pings_sent: deque = deque(maxlen=16)
         self._data_parity = 0
         self._last_rx = 0.0
         self._last_loop = None
@@ -171,6 +174,7 @@ class Session:
         self._tick64 = 0
         self._last_pub_tick = None
         self._run = False              # the motor should run (start confirmed and not stopped since)
+        self._start_by = None          # deadline for the board state to confirm a START
         self._autostart = cfg.autostart
         self._resume = False
         self._fault = 0                # latched fault bits (current | past); 0 = none
@@ -239,6 +243,19 @@ class Session:
             "data_crc": None if self.caps is None else bool(self.caps.data_crc),
         }
 
+    def health(self, prev: dict | None = None) -> tuple[int, str, dict]:
+        """(level 0 OK / 1 WARN / 2 ERROR, message, stats) for /diagnostics; `prev` = the last stats."""
+        s, prev = self.stats(), prev or {}
+        new_err = s["errors"] - prev.get("errors", 0)
+        new_miss = s["missing_samples"] - prev.get("missing_samples", 0)
+        if s["fault_latched"]:
+            return 2, f"board fault {','.join(s['fault_latched'])} latched: stopped, acknowledge with ~/fault_ack", s
+        if s["state"] != "streaming":
+            return 2, f"link {s['state']}: {s['error'] or 'connecting'}", s
+        if new_err or new_miss:
+            return 1, f"{new_err} frame errors, {new_miss} samples missing since the last report", s
+        return 0, f"streaming {s['sample_rate_hz']:g} Hz", s
+
     # --- the I/O loop --------------------------------------------------------------------------
 
     def _call(self, what) -> Future:
@@ -294,6 +311,7 @@ class Session:
             self.error = f"cannot open {self.cfg.port}: {exc}"
             return
         self.parser.reset()
+        self.error = "handshake in progress"
         self._event("port_open", port=self.cfg.port)
         self._begin_handshake(now)
 
@@ -339,6 +357,7 @@ class Session:
 
     def _send_ping(self, now):
         self._ping_no = (self._ping_no + 1) & 0xFFFF
+        self._pings_sent.append(self._ping_no)
         self._ping_until = now + 2 * max(self.cfg.request_timeout_s, self.cfg.beacon_period_s)
         self.parser.accept.add(fr.PING)
         self._write(self.framing.encode(fr.PING, info=fr.ping_info(0, 0, self._ping_no)))
@@ -353,6 +372,7 @@ class Session:
             self.framing.max_payload[fr.RESPONSE] = got.txs_bytes
             self.framing.max_payload[fr.ASYNC] = min(got.txa_bytes, 8191)
             self.state, self._hs_tries = "ping", 0
+            self._pings_sent.clear()
             self._hs_deadline = now + self.cfg.beacon_period_s
             self.parser.accept = {fr.PING, fr.ASYNC, fr.NACK}
             self._send_ping(now)
@@ -371,7 +391,9 @@ class Session:
     def _on_ping(self, info, now):
         c_bit, n_bit, number = fr.ping_fields(info)
         if self.state == "ping":
-            if number != self._ping_no or not c_bit:
+            # a slow board may answer an earlier ping of this handshake; once CONNECTED it echoes header
+            # byte 1 instead of the number (A10): accept both forms of any ping sent since the beacon
+            if not c_bit or not any(number in (n, (n & 0xF) << 4) for n in self._pings_sent):
                 return
             self._data_parity = n_bit
             self._enter_setup(now)
@@ -500,6 +522,12 @@ class Session:
 
     def _board_report(self, state, faults):
         self.board["state"], self.board["faults"] = state, faults
+        if self._run:
+            if state in RUNNING_STATES:
+                self._start_by = None  # START confirmed by the board state
+            elif self._start_by is None or self.mono() > self._start_by:
+                self._run = False  # the board is not running although we think it is (A8, or it stopped itself)
+                self._event("board_not_running", state=mcp.STATES.get(state, state))
         bits = ((faults >> 16) | faults) & 0xFFFF
         if bits and not self._ack_pending and bits & ~self._fault:
             self._fault |= bits
@@ -564,6 +592,7 @@ class Session:
             if status == mcp.MCP_CMD_OK:
                 self._run = True
                 self._ref_t = None
+                self._start_by = self.mono() + 1.0  # the board state must show it running by then (A8)
                 self._event("started")
             else:
                 self._event("start_refused", reason=mcp.STATUS_NAMES.get(status, status))
@@ -589,9 +618,16 @@ class Session:
                     fut.set_exception(LinkError(f"link not ready ({self.state})"))
                     continue
                 self._ack_pending = True
-                r = self._request(mcp.command(mcp.FAULT_ACK), "FAULT_ACK")
+                self._request(mcp.command(mcp.FAULT_ACK), "FAULT_ACK")
+
+                def acked(rf, fut=fut):
+                    if rf.exception() is None and self._fault:
+                        fut.set_exception(LinkError(f"fault {mcp.fault_names(self._fault)} still present"))
+                    else:
+                        _chain(rf, fut)
+
                 self._request(mcp.get_registers([mcp.REG_STATUS, mcp.REG_FAULTS_FLAGS]), "GET STATUS",
-                              self._after_status).future.add_done_callback(lambda rf, fut=fut: _chain(rf, fut))
+                              self._after_status).future.add_done_callback(acked)
             elif what == "close":
                 self._closing = True
                 self._close_deadline = now + 1.0
