@@ -156,6 +156,8 @@ def test_bench_matching_is_exact_on_repeated_values():
     assert m.tolist() == [0, 1, 3, 5, 6] and intact[m].all()
     assert match(sent, np.array([[9, 9, 9, 9, 9, 9]], np.int16)).tolist() == [-1]
     assert match(sent, sent[[5, 0]]).tolist() == [5, -2]  # out of order
+    sent[2, 1] = 7  # a value that only a damaged packet carried
+    assert match(sent, sent[[2]], intact).tolist() == [-3]
 
 
 # --- clock sync ----------------------------------------------------------------------------------
@@ -283,7 +285,7 @@ def test_session_recovers_from_corruption_and_disconnect(emulator):
     # every published sample comes from an intact packet, and the bridge counted every missing one
     pub = np.concatenate([mcp.Scaling().from_si(g[1])[0] for g in got])
     m = match(log[:, 4:].astype(np.int16), pub, sent_status == 0)
-    assert np.all(m >= 0) and np.all(sent_status[m] == 0)
+    assert np.all(m >= 0)
     span = (log[m[-1], 0] - log[m[0], 0]) // 10 + 1
     assert s.st.missing_samples == span - len(m)
     ev = [e["event"] for e in s.events]
@@ -384,7 +386,7 @@ def test_bridge_node_streams_stamps_and_stops(tmp_path):
     d = np.load(rec)
     pub = _raw_of(np.array([m.position for m in samples]), mcp.Scaling())
     m = match(d["raw"], pub, d["status"] == 0)
-    assert np.all(m >= 0) and np.all(d["status"][m] == 0)  # nothing corrupted was published
+    assert np.all(m >= 0)  # every sample equals an intact sent one, in order: nothing corrupted was published
     with open(stats) as f:
         s = json.load(f)["stats"]
     with open(str(tmp_path / "emu.json")) as f:

@@ -8,11 +8,11 @@ setup(
     name=package_name,
     version="0.1.0",
     packages=["icl", "icl_estimator_node"],
-    package_data={"icl": ["checkpoints/*.pt"]},
+    package_data={"icl": ["checkpoints/*.pt", "checkpoints/*.onnx"]},
     data_files=[
         ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
         ("share/" + package_name, ["package.xml"]),
-        ("share/" + package_name + "/checkpoints", glob("icl/checkpoints/*.pt")),
+        ("share/" + package_name + "/checkpoints", glob("icl/checkpoints/*.pt") + glob("icl/checkpoints/*.onnx")),
     ],
     install_requires=["setuptools", "numpy", "torch"],
     zip_safe=False,

@@ -41,6 +41,8 @@ def main(argv=None) -> int:
         return 2
     except KeyboardInterrupt:
         return 130
+    except BrokenPipeError:  # output piped into head & co.
+        return 0
 
 
 def parse_assignments(items, what="parameter") -> dict:

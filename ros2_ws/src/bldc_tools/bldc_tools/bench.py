@@ -65,6 +65,16 @@ def _wait_rusage(proc, timeout_s):
     return ru
 
 
+def _niced(nice: int):
+    """preexec_fn giving a child (and every thread it starts) this nice value; negative needs root/CAP_SYS_NICE."""
+    if not nice:
+        return None
+
+    def fn():
+        os.setpriority(os.PRIO_PROCESS, 0, nice)
+    return fn
+
+
 def _cpu_pct(ru, wall):
     return round(100.0 * (ru.ru_utime + ru.ru_stime) / max(wall, 1e-9), 1)
 
@@ -90,25 +100,36 @@ def cmd_pipeline(args) -> int:
     env = bench_env()
     tmp = Path(args.workdir or "out/bench_pipeline")
     tmp.mkdir(parents=True, exist_ok=True)
+    pre = _niced(args.nice)
     meter = subprocess.Popen([sys.executable, "-m", "bldc_tools.bench", "meter", "--estimators", ",".join(n for n, _ in specs),
                               "--expect", str(int(args.duration * 1000))],
-                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, preexec_fn=pre)
     if meter.stdout.readline().strip() != "ready":
         meter.kill()
         raise RuntimeError(f"meter failed to start: {meter.stderr.read()[-2000:]}")
     procs = {}
     for n, spec in specs:
         procs[spec.name] = subprocess.Popen(command(spec), stdout=open(tmp / f"{spec.name}.log", "w"),
-                                            stderr=subprocess.STDOUT, env=env)
+                                            stderr=subprocess.STDOUT, env=env, preexec_fn=pre)
     if args.record:
         bag = tmp / "pipeline.mcap"
         procs["recorder"] = subprocess.Popen(command(RECORDER) + ["--ros-args", "-p", f"output:={bag}", "-p", "overwrite:=true"],
-                                             stdout=open(tmp / "recorder.log", "w"), stderr=subprocess.STDOUT, env=env)
+                                             stdout=open(tmp / "recorder.log", "w"), stderr=subprocess.STDOUT, env=env, preexec_fn=pre)
+    # start the drive once the consumers are up and idle (model loaded), as `bldc up` does
+    deadline = time.monotonic() + 90
+    while time.monotonic() < deadline and not all(
+            (tmp / f"{spec.name}.log").exists() and "/bldc/samples ->" in (tmp / f"{spec.name}.log").read_text()
+            for _, spec in specs):
+        if any(p.poll() is not None for p in procs.values()):
+            raise RuntimeError(f"a node exited early; logs in {tmp}")
+        time.sleep(0.2)
+    time.sleep(1.0)
     t_sim = time.monotonic()
     n_subs = 1 + len(specs) + (1 if args.record else 0)
     sim = subprocess.Popen([sys.executable, "-m", "bldc_sim_node.node", "--ros-args", "-p", f"profile:={args.profile}",
                             "-p", f"duration_s:={args.duration}", "-p", "on_end:=stop", "-p", f"wait_for_subscribers:={n_subs}",
-                            "-p", "seed:=1"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
+                            "-p", "seed:=1"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
+                           preexec_fn=pre)
     sim_ru = _wait_rusage(sim, args.duration + 120)
     sim_wall = time.monotonic() - t_sim
     sim_log = sim.stdout.read()
@@ -130,7 +151,7 @@ def cmd_pipeline(args) -> int:
     sent = int(mm.group(1))
     stream_s = float(mm.group(4))
     s_missing = sent - m["samples"]["unique"]
-    out = {"bench": "pipeline", "duration_s": args.duration, "profile": args.profile,
+    out = {"bench": "pipeline", "duration_s": args.duration, "profile": args.profile, "nice": args.nice,
            "estimators": [n for n, _ in specs], "recorder": bool(args.record),
            "samples": {"sent": sent, **m["samples"], "missing": s_missing,
                        "missing_pct": round(100.0 * s_missing / max(1, sent), 4)},

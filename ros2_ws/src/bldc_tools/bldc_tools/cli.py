@@ -90,6 +90,8 @@ def register(sub, bench):
     up.add_argument("--no-ekf", action="store_true")
     up.add_argument("--duration", type=float, help="stop after this many seconds (default: Ctrl-C)")
     up.add_argument("--log-dir", help="node logs (default out/up/<time>/)")
+    up.add_argument("--nice", type=int, default=0, help="nice value of the drive and estimator nodes (negative: higher "
+                    "priority, needs root/CAP_SYS_NICE)")
     up.set_defaults(func=cmd_up)
 
     demo = sub.add_parser("demo", help="sim + transformer + EKF + recorder for the fixed profile, then the score table and report")
@@ -103,6 +105,8 @@ def register(sub, bench):
     bp.add_argument("--estimators", default="icl,ekf")
     bp.add_argument("--profile", default="random_steps")
     bp.add_argument("--record", action="store_true", help="run the recorder too")
+    bp.add_argument("--nice", type=int, default=0, help="nice value of the pipeline's processes (e.g. -5 on a lab PC "
+                    "shared with other work; negative needs root)")
     bp.add_argument("--workdir", help="logs (default out/bench_pipeline)")
     bp.add_argument("--json", nargs="?", const="-", default="-", help="write JSON here (default stdout)")
     bp.set_defaults(func=lambda a: _bench("cmd_pipeline", a))

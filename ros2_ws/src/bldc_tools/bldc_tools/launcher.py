@@ -95,7 +95,7 @@ class Stack:
         self.env = dict(env or os.environ, PYTHONUNBUFFERED="1")
         self.children: list[Child] = []
 
-    def start(self, spec: NodeSpec, params_file=None, overrides: dict | None = None) -> Child:
+    def start(self, spec: NodeSpec, params_file=None, overrides: dict | None = None, nice: int = 0) -> Child:
         args = ["--ros-args"]
         if params_file:
             args += ["--params-file", str(params_file)]
@@ -103,8 +103,9 @@ class Stack:
             args += ["-p", f"{k}:={_ros_value(v)}"]
         log = self.log_dir / f"{spec.name}.log"
         f = open(log, "w")
+        pre = (lambda: os.setpriority(os.PRIO_PROCESS, 0, nice)) if nice else None
         proc = subprocess.Popen(command(spec) + (args if len(args) > 1 else []), stdout=f, stderr=subprocess.STDOUT,
-                                env=self.env, start_new_session=True)
+                                env=self.env, start_new_session=True, preexec_fn=pre)
         f.close()
         child = Child(spec, proc, log)
         self.children.append(child)
@@ -250,7 +251,7 @@ class Monitor:
 
 def run_stack(stack_name: str, params_file, record: str | None, log_dir, drive_overrides=None, exit_with_drive=False,
               max_duration_s: float = 0.0, with_ekf: bool = True, status=True, recorder_meta=None, env=None,
-              monitor_in_wait=True, settle_s: float = 1.0) -> dict:
+              monitor_in_wait=True, settle_s: float = 1.0, nice: int = 0) -> dict:
     """Start the stack, show the status line until Ctrl-C / the drive exits (exit_with_drive) / max_duration_s,
     then stop everything in order. Returns {node: exit code} and the bag path."""
     params_file = Path(params_file)
@@ -286,7 +287,7 @@ def run_stack(stack_name: str, params_file, record: str | None, log_dir, drive_o
                 over["metadata"] = list(base_meta) + meta
             st.start(RECORDER, params_file, over)
         for s in specs:
-            st.start(s, params_file)
+            st.start(s, params_file, nice=nice)
         monitor = Monitor() if status else None
         n_subs = len(specs) + (1 if record else 0) + (1 if monitor else 0)
         d_over = dict(drive_overrides or {})
@@ -298,7 +299,7 @@ def run_stack(stack_name: str, params_file, record: str | None, log_dir, drive_o
             ready = monitor.wait_for_subscribers(n_subs, timeout_s=90.0, alive=lambda: all(c.rc is None for c in st.children))
             if ready:
                 monitor.spin(settle_s)
-        st.start(drive, params_file, d_over)
+        st.start(drive, params_file, d_over, nice=nice)
         print(f"bldc up --{stack_name}: {', '.join(c.spec.name for c in st.children)}; params {params_file}; "
               f"logs {st.log_dir}" + (f"; recording {record}" if record else "") + "; Ctrl-C stops", flush=True)
         last_print = 0.0
@@ -358,7 +359,8 @@ def cmd_up(args) -> int:
     params = Path(args.params) if args.params else config_path(stack)
     log_dir = Path(args.log_dir or Path("out") / "up" / time.strftime("%Y%m%d_%H%M%S"))
     res = run_stack(stack, params, args.record, log_dir, with_ekf=not args.no_ekf,
-                    max_duration_s=args.duration or 0.0, drive_overrides=None, monitor_in_wait=False)
+                    max_duration_s=args.duration or 0.0, drive_overrides=None, monitor_in_wait=False,
+                    nice=getattr(args, "nice", 0) or 0)
     if res["bag"]:
         print(f"bag: {res['bag']}  (bldc bag info {res['bag']}; bldc eval {res['bag']})")
     return 0 if res["reason"] in ("Ctrl-C", "SIGTERM", "max duration", "drive finished") else 1

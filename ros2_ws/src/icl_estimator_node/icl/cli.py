@@ -38,6 +38,11 @@ def register(sub, bench):
     tf.add_argument("--grid-ms", default="0,10,20,30,40,50,60,80,100,120,150,200")
     tf.set_defaults(func=cmd_tune_filter)
 
+    cu = icsub.add_parser("curve", help="plot validation RMSE vs training wall time from a checkpoint's history")
+    cu.add_argument("checkpoint", help="preferably <run>.last.pt (full history)")
+    cu.add_argument("--out", required=True, help="PNG")
+    cu.set_defaults(func=cmd_curve)
+
     sh = icsub.add_parser("ship", help="install a trained checkpoint as the shipped one (+ its ONNX twin)")
     sh.add_argument("checkpoint")
     sh.add_argument("--kind", choices=("low", "high"), required=True)
@@ -109,6 +114,30 @@ def cmd_tune_filter(args):
     tmp.replace(args.checkpoint)
     print(json.dumps({"checkpoint": str(args.checkpoint), "output_tau_s": best,
                       "rmse_rpm_by_tau_ms": {round(k * 1000): round(v, 2) for k, v in table.items()}}))
+    return 0
+
+
+def cmd_curve(args):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import torch
+
+    hist = torch.load(args.checkpoint, map_location="cpu", weights_only=False)["history"]
+    t = [h["wall_s"] / 60 for h in hist]
+    fig, ax = plt.subplots(figsize=(7, 3.5))
+    for key in sorted({k for h in hist for k in h if k.startswith("real_rmse_rpm.")}):
+        ax.plot(t, [h.get(key) for h in hist], "o-", label=key.split(".", 1)[1] + " (real, raw output)")
+    ax.plot(t, [h["sim_rmse_rpm"] for h in hist], "s--", label="simulated validation motors")
+    ax.set_xlabel("training wall time (min, 2-core CPU)")
+    ax.set_ylabel("RMSE (rpm)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(args.out, dpi=90)
+    print(json.dumps({"out": args.out, "points": [{"min": round(a, 2), **{k: round(v, 2) for k, v in h.items()
+                                                                         if isinstance(v, float)}} for a, h in zip(t, hist)]}))
     return 0
 
 

@@ -32,9 +32,9 @@ from .effects_fit import (CANDIDATES, CHANNEL, ELECTRICAL, GENERIC_EL, GENERIC_M
                           WINDOW, Model, Problem, gap_of)
 from .signals import prepare
 
-BIC_MIN = 10.0
+BIC_MIN = 5.0
 HOLDOUT_MIN = 10.0
-SHRINK_MIN = 0.05
+SHRINK_MIN = 0.03
 EXPLAINED_MIN = 0.82
 #: the calibration alone is the verdict only when the generic basis finds less structure than this
 #: (share of the channel's gap) after it

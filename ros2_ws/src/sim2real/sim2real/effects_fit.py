@@ -13,8 +13,9 @@ window with the trapezoid kernel that the interval-average speeds imply):
 Each effect's regressors follow from the simulator's definition of the effect (bldc_sim.effects,
 bldc_sim.simulate; tests/test_diagnosis.py checks the recovered values against the simulator):
 
-  dead_time         applied voltage v_cmd - Vdt * Clarke(tanh(i_x / band)): regressor Clarke(tanh) e^{-j theta},
-                    coefficient Vdt; band from a short grid (a parameter of the fit)
+  dead_time         applied voltage v_cmd - Vdt * Clarke(tanh(i_x / band)): regressor Clarke(tanh) e^{-j theta}
+                    (phase currents from the 3-sample smoothed measured current), coefficient Vdt; band
+                    from a short grid (a parameter of the fit)
   current_offset    measured = true + o (alpha-beta); the loop regulates the measured current, so the
                     voltage lacks Rs * o: regressors -Rs e^{-j theta} and -j Rs e^{-j theta}, coefficients o_a, o_b
   current_gain      measured = diag(ga, gb) true; only the differential part b = (1/ga - 1/gb)/2 is
@@ -85,8 +86,13 @@ def hp(x, n=5):
 
 
 def dead_time_regressor(s: Signals, band: float):
-    ia = s.i_ab.real
-    ib = -0.5 * ia + 0.8660254037844386 * s.i_ab.imag
+    """Clarke(tanh(i_phase / band)) in the encoder frame. The phase currents come from the measured dq
+    current smoothed over 3 samples: the dead-time voltage follows the true current's direction, which
+    at the small currents of a steady run is buried in the sensor noise of a single sample."""
+    i = uniform_filter1d(s.i.real, 3, mode="nearest") + 1j * uniform_filter1d(s.i.imag, 3, mode="nearest")
+    i_ab = i * np.exp(1j * s.theta)
+    ia = i_ab.real
+    ib = -0.5 * ia + 0.8660254037844386 * i_ab.imag
     ic = -ia - ib
     ea, eb, ec = (np.tanh(x / band) for x in (ia, ib, ic))
     return ((2 * ea - eb - ec) / 3.0 + 1j * (eb - ec) / np.sqrt(3.0)) * np.exp(-1j * s.theta)

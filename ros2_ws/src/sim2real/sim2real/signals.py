@@ -1,8 +1,10 @@
 """A recording turned into the signals the residual model works on, and the samples it may use.
 
 * Electrical angle unwrapped with the encoder speed resolving the 2*pi ambiguity; the electrical
-  speed at each sample is the central difference of that angle (exact for the simulator's logs and far
-  better than the lab's held, ~3 rpm quantised encoder speed).
+  speed at each sample is the central difference of that angle (exact for the simulator's logs).
+  The lab drive logs its *extrapolated* angle (last encoder capture + held speed x time), corrected by
+  up to ~2 rad when a capture arrives: detected (the increments equal the held speed x Ts) and
+  replaced by the shape-preserving interpolation through the samples right after each correction.
 * Rotor-frame (encoder-frame) current and voltage. The logged voltage is turned forward by
   we * TD0: the simulator computes a PWM period's command at the period's first angle and holds it
   while the rotor turns, so the voltage acting on the rotor frame leads the logged one by half a PWM
@@ -76,6 +78,30 @@ def _dilate(mask, k):
     return out
 
 
+def _extrapolated(d, a0, a1):
+    """Is the logged angle the drive's extrapolation (last encoder capture + held speed * time)? Then
+    nearly every increment equals the held encoder speed times the sample time exactly."""
+    moving = np.abs(a0) > 0.1
+    if moving.sum() < 50:
+        return False
+    regular = np.minimum(np.abs(d - a0), np.abs(d - a1)) < 0.02
+    return bool(np.mean(regular[moving]) > 0.5)
+
+
+def _reconstruct_angle(t, th_u, d, a0, a1):
+    """The lab drive logs its extrapolated angle, corrected by up to ~2 rad when a new encoder capture
+    arrives (sparse at low speed). The samples right after a correction carry the fresh capture; the
+    rotor angle is taken as the shape-preserving interpolation through them."""
+    from scipy.interpolate import PchipInterpolator
+
+    corr = (np.abs(d - a0) > 0.02) & (np.abs(d - a1) > 0.02)
+    knots = np.r_[0, np.flatnonzero(corr) + 1, len(t) - 1]
+    knots = np.unique(knots)
+    if len(knots) < 4:
+        return th_u
+    return PchipInterpolator(t[knots], th_u[knots])(t)
+
+
 def prepare(rec, pole_pairs: int = POLE_PAIRS, td0_s: float = TD0_S) -> Signals:
     t = np.asarray(rec["t"], float)
     ts = float(np.median(np.diff(t)))
@@ -89,6 +115,12 @@ def prepare(rec, pole_pairs: int = POLE_PAIRS, td0_s: float = TD0_S) -> Signals:
     pred = pole_pairs * 0.5 * (w_enc[1:] + w_enc[:-1]) * np.diff(t)
     d = pred + (d - pred + np.pi) % (2 * np.pi) - np.pi
     th_u = np.r_[th[0], th[0] + np.cumsum(d)]
+    th_log = th_u
+    adv = pole_pairs * w_enc * ts
+    extrap = _extrapolated(d, adv[:-1], adv[1:])
+    if extrap:
+        th_u = _reconstruct_angle(t, th_u, d, adv[:-1], adv[1:])
+        th = th_u
     we = np.gradient(th_u, t) if n > 2 else np.zeros(n)
     rot = np.exp(-1j * th)
     i = i_ab * rot
@@ -115,4 +147,6 @@ def prepare(rec, pole_pairs: int = POLE_PAIRS, td0_s: float = TD0_S) -> Signals:
     jump = di > thr
     settled = valid & ~np.r_[False, jump] & ~np.r_[jump, False]
     return Signals(getattr(rec, "name", "recording"), ts, t, th, th_u, we, w_enc, i_ab, v_ab, i, v, valid,
-                   settled, jump, idle, event, pole_pairs, meta={"jump_threshold_a": thr})
+                   settled, jump, idle, event, pole_pairs,
+                   meta={"jump_threshold_a": thr, "angle_extrapolated": bool(extrap),
+                         "angle_correction_rms_rad": float(np.sqrt(np.mean((th_log - th_u) ** 2)))})

@@ -38,7 +38,7 @@ def scenarios(args) -> dict:
         "corrupt_1pct_disconnect_2s": {"duration": fd, "emu": ["--corrupt-rate", "0.01", "--disconnect", f"{fd * 0.4:g}:2"]},
         "garbage": {"duration": min(fd, 10.0), "emu": ["--garbage-rate", "0.05"]},
         "dropped_1pct": {"duration": min(fd, 10.0), "emu": ["--drop-rate", "0.01"]},
-        "stall": {"duration": min(fd, 10.0), "emu": ["--stall", "4:0.5"]},
+        "stall": {"duration": min(fd, 10.0), "emu": ["--stall", "4:1"]},  # > the 0.5 s watchdog
         "board_fault": {"duration": min(fd, 10.0), "emu": ["--fault", "4:0.02"]},
     }
 
@@ -142,20 +142,13 @@ def _raw_of(values: np.ndarray, sc: Scaling) -> np.ndarray:
     return q.astype(np.int16)
 
 
-def match(sent_raw: np.ndarray, pub_raw: np.ndarray, intact=None):
-    """In-order matching of published rows to sent rows by exact value: each published row takes the
-    first equal sent row after the previous match (the subsequence test: it never misses an in-order
-    match). Returns the index into sent, -1 for a row never sent, -2 for a row equal only to rows at or
-    before the previous match (out of order / duplicate). Then, where equal values repeat (a motor at
-    rest), a match on a damaged row moves to an intact equal row between its neighbours if there is one."""
-    intact = np.ones(sent_raw.shape[0], bool) if intact is None else intact
+def _greedy(sent_raw, pub_keys):
     where = {}
     for i, row in enumerate(sent_raw):
         where.setdefault(row.tobytes(), []).append(i)
-    out = np.empty(pub_raw.shape[0], dtype=np.int64)
-    keys = [row.tobytes() for row in pub_raw]
+    out = np.empty(len(pub_keys), dtype=np.int64)
     ptr = -1
-    for j, key in enumerate(keys):
+    for j, key in enumerate(pub_keys):
         idx = where.get(key)
         if not idx:
             out[j] = -1
@@ -165,17 +158,24 @@ def match(sent_raw: np.ndarray, pub_raw: np.ndarray, intact=None):
             out[j] = -2
             continue
         ptr = out[j] = idx[k]
-    ok = np.flatnonzero(out >= 0)
-    for n, j in enumerate(ok):
-        if intact[out[j]]:
-            continue
-        lo = out[ok[n - 1]] if n else -1
-        hi = out[ok[n + 1]] if n + 1 < ok.size else sent_raw.shape[0]
-        idx = where[keys[j]]
-        for i in idx[bisect.bisect_right(idx, lo):bisect.bisect_left(idx, hi)]:
-            if intact[i]:
-                out[j] = i
-                break
+    return out
+
+
+def match(sent_raw: np.ndarray, pub_raw: np.ndarray, intact=None):
+    """In-order matching of published rows to the *intact* sent rows by exact value: each published row
+    takes the first equal intact row after the previous match (the subsequence test, so equal values of
+    a motor at rest never cause a false miss). Returns the index into sent, -1 for a row equal to no
+    sent row, -2 for one equal only to intact rows at or before the previous match (out of order), -3
+    for one equal only to rows of damaged / unsent packets (a corrupted sample got through)."""
+    intact = np.ones(sent_raw.shape[0], bool) if intact is None else np.asarray(intact, bool)
+    keys = [row.tobytes() for row in pub_raw]
+    ii = np.flatnonzero(intact)
+    m = _greedy(sent_raw[ii], keys)
+    out = np.where(m >= 0, ii[np.maximum(m, 0)], m)
+    bad = {row.tobytes() for row in sent_raw[~intact]}
+    for j in np.flatnonzero(out == -1):
+        if keys[j] in bad:
+            out[j] = -3
     return out
 
 
@@ -195,12 +195,10 @@ def analyse(name, emu_rec, sub_rec, bridge_stats) -> dict:
     transmitted = np.isin(status, (0, 1, 2))  # intact, corrupted, dropped on the wire
     pos, stamps, recv = sub["positions"], sub["stamps"], sub["recv_ns"]
     m = match(raw, _raw_of(pos, Scaling()), status == 0)
-    ok = m >= 0
-    from_bad = ok & (status[np.where(ok, m, 0)] != 0)  # a sample of a damaged/unsent packet
-    corrupt = int(np.sum(m == -1) + np.sum(from_bad))
+    corrupt = int(np.sum((m == -1) | (m == -3)))
     out_of_order = int(np.sum(m == -2))
     mono = bool(np.all(np.diff(stamps) > 0)) if stamps.size > 1 else True
-    good = ok & ~from_bad
+    good = m >= 0
     ticks_pub = tick[m[good]]
     span = int((ticks_pub[-1] - ticks_pub[0]) // 10 + 1) if ticks_pub.size else 0
     err_ms = (stamps[good] - due[m[good]]) / 1e6
