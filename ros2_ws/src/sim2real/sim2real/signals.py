@@ -81,11 +81,10 @@ def _dilate(mask, k):
 def _extrapolated(d, a0, a1):
     """Is the logged angle the drive's extrapolation (last encoder capture + held speed * time)? Then
     nearly every increment equals the held encoder speed times the sample time exactly."""
-    moving = np.abs(a0) > 0.1
-    if moving.sum() < 50:
-        return False
-    regular = np.minimum(np.abs(d - a0), np.abs(d - a1)) < 0.02
-    return bool(np.mean(regular[moving]) > 0.5)
+    # a rotor cannot change its angle increment by half a radian within 10 ms (that would take
+    # ~50 krpm/s at 100 Hz); an extrapolating drive does it at every late capture
+    big = np.minimum(np.abs(d - a0), np.abs(d - a1)) > 0.5
+    return bool(big.sum() >= 10)
 
 
 def _reconstruct_angle(t, th_u, d, a0, a1):
@@ -94,7 +93,7 @@ def _reconstruct_angle(t, th_u, d, a0, a1):
     rotor angle is taken as the shape-preserving interpolation through them."""
     from scipy.interpolate import PchipInterpolator
 
-    corr = (np.abs(d - a0) > 0.02) & (np.abs(d - a1) > 0.02)
+    corr = np.minimum(np.abs(d - a0), np.abs(d - a1)) > np.maximum(0.02, 0.03 * np.abs(a0))
     knots = np.r_[0, np.flatnonzero(corr) + 1, len(t) - 1]
     knots = np.unique(knots)
     if len(knots) < 4:
