@@ -80,10 +80,6 @@ def choose_noise(sigs) -> dict:
     return {"on": on, "rss_share_removed": float(gain), "k_d_v_per_a": m1.noise_k[0], "k_q_v_per_a": m1.noise_k[1]}
 
 
-def _entry_common(name, ch, g_before, g_after, shrink_key="current"):
-    return {"name": name, "channel": ch, "gap_before": g_before, "gap_after": g_after}
-
-
 def _gap_brief(g):
     return {k: (round(v, 6) if isinstance(v, float) else v) for k, v in g.items()}
 
@@ -194,12 +190,65 @@ def run_diagnosis(fit_recs, holdout_recs=(), candidates=CANDIDATES, noise: str |
         structure = {ch: round(_shrink(g_base, g_gen[ch], ch), 4) for ch in ("current", "speed")}
     dec = decide(entries, pm, candidates, g_base, structure)
     structured = max(structure.values()) > STRUCTURE_MAX
+    # --- how far: the verdict and the top few supported effects combined
+    gap = {"fit": {"nominal": _gap_brief(g_nom), "calibrated": _gap_brief(g_base)}}
+    if ph is not None:
+        gap["holdout"] = {"nominal": _gap_brief(g_nom_h), "calibrated": _gap_brief(g_base_h)}
+    supported = [e["name"] for e in dec["effects"] if e.get("supported") and e["name"] not in ("none", "parameter_mismatch")]
+    combos = {}
+    if dec["verdict"] not in ("none", "parameter_mismatch"):
+        combos["verdict"] = (dec["verdict"],)
+    for k in (2, 3):
+        if len(supported) >= k:
+            combos[f"top{k}"] = tuple(supported[:k])
+    combo_models = {}
+    for label, effs in combos.items():
+        mc = models[effs[0]] if len(effs) == 1 else pf.fit(effs)
+        gap["fit"][label] = dict(_gap_brief(gap_of(pf.residuals(mc))), effects=list(effs))
+        combo_models[label] = mc
+        if ph is not None:
+            mch = ph.fit(effs, frozen=mc)
+            combo_models[label + "@holdout"] = mch
+            gap["holdout"][label] = dict(_gap_brief(gap_of(ph.residuals(mch))), effects=list(effs))
+    for part in gap.values():
+        if "verdict" in part:
+            ch = CHANNEL[dec["verdict"]]
+            part["verdict_shrink_vs_calibrated"] = {
+                "current": round(_shrink(part["calibrated"], part["verdict"], "current"), 4),
+                "speed": round(_shrink(part["calibrated"], part["verdict"], "speed"), 4),
+                "channel": ch}
+    # per held-out recording (the real-data bar is per file)
+    per_file = []
+    if ph is not None and "verdict" in combo_models:
+        mv = combo_models["verdict"]
+        for r, s in enumerate(ho_s):
+            p1 = Problem([s], noise=noise_info["on"])
+            p1.set_scales()
+            b1 = p1.fit(())
+            v1 = p1.fit(combos["verdict"], frozen=mv)
+            g0, g1 = gap_of(p1.residuals(b1)), gap_of(p1.residuals(v1))
+            ch = CHANNEL[dec["verdict"]]
+            per_file.append({"recording": s.name, "channel": ch, "calibrated": round(g0[_ch_key(ch)], 6),
+                             "verdict": round(g1[_ch_key(ch)], 6), "shrink": round(_shrink(g0, g1, ch), 4)})
+        gap["holdout_per_recording"] = per_file
+    # --- where (on the held-out recordings when there are any: the diagnosis' claim is checked there)
+    from .localise import where as where_of
+
+    loc_p, loc_m = (ph, base_h) if ph is not None else (pf, base)
+    where = where_of(loc_p, loc_p.residuals(loc_m))
+    where_after = None
+    if "verdict" in combo_models:
+        mv = combo_models["verdict@holdout"] if ph is not None else combo_models["verdict"]
+        where_after = where_of(loc_p, loc_p.residuals(mv))
     result = {
         "verdict": dec["verdict"],
         "confidence": dec["confidence"],
         "structured_residual": structure,
         "best_partial": dec["best_partial"],
         "effects": dec["effects"],
+        "where": where,
+        "where_after_verdict": where_after,
+        "gap": gap,
         "calibration": {"fit": base.base(), "nominal": {"rs_ohm": NOMINAL.motor.rs_ohm, "ls_h": NOMINAL.motor.ls_h,
                                                         "psi_wb": NOMINAL.motor.psi_wb, "j_kgm2": NOMINAL.j_total_kgm2},
                         "holdout": base_h.base() if ph is not None else None},
@@ -208,7 +257,7 @@ def run_diagnosis(fit_recs, holdout_recs=(), candidates=CANDIDATES, noise: str |
         "recordings": {"fit": [s.name for s in fit_s], "holdout": [s.name for s in ho_s]},
         "wall_s": round(time.time() - t0, 3),
     }
-    result["_internal"] = {"entries": entries, "pm": pm, "g_base": g_base, "structure": structure, "pf": pf, "ph": ph, "base": base, "nominal": nominal, "models": models,
+    result["_internal"] = {"combo_models": combo_models, "entries": entries, "pm": pm, "g_base": g_base, "structure": structure, "pf": pf, "ph": ph, "base": base, "nominal": nominal, "models": models,
                            "base_h": base_h if ph is not None else None,
                            "gen": {"current": gen_el, "speed": gen_me}}
     return result
@@ -239,3 +288,21 @@ def decide(entries, pm, candidates, g_base, structure) -> dict:
     return {"verdict": verdict, "confidence": confidence,
             "best_partial": partial[0]["name"] if (verdict == "none" and partial) else None,
             "effects": [dict(e) for e in ordered]}
+
+
+def to_json(result: dict) -> dict:
+    """The result without internals, numpy scalars as plain numbers."""
+    def clean(x):
+        if isinstance(x, dict):
+            return {str(k): clean(v) for k, v in x.items() if not str(k).startswith("_")}
+        if isinstance(x, (list, tuple)):
+            return [clean(v) for v in x]
+        if isinstance(x, (np.floating, float)):
+            v = float(x)
+            return v if math.isfinite(v) else None
+        if isinstance(x, (np.integer,)):
+            return int(x)
+        if isinstance(x, np.bool_):
+            return bool(x)
+        return x
+    return clean(result)

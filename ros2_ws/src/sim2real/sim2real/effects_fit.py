@@ -166,11 +166,16 @@ class MechWindows:
 
 
 def mech_windows(s: Signals, n_win: int = WINDOW, m: int = SUBSTEPS, cogging_periods: float = EFX.cogging_periods,
-                 coulomb_band: float = EFX.coulomb_band_rad_s) -> MechWindows:
+                 coulomb_band: float = EFX.coulomb_band_rad_s, ramp: int | None = None) -> MechWindows:
+    """Window integrals of the torque balance. The window's edge speeds are averages over `ramp`
+    intervals, w_R[k] = (theta[k+R] - theta[k]) / (R Ts p); then exactly
+    J (w_R[k+N] - w_R[k]) = Int T(s) kernel(s) ds with a kernel rising over intervals k..k+R-1, flat to
+    k+N, falling over k+N..k+N+R-1. Signals inside an interval: iq and w linear between the samples,
+    the angle quadratic through both ends (16-point midpoint quadrature)."""
     p, ts = s.pole_pairs, s.ts
+    R = int(ramp or s.meta.get("speed_ramp_samples", 1))
     n = len(s)
     dth = np.diff(s.theta_u)
-    w_bar = dth / (p * ts)                 # interval-average mechanical speed, intervals 0..n-2
     w_s = s.we / p                         # at the samples
     iq = s.i.imag
     tau = (np.arange(m) + 0.5) / m         # fraction of the interval
@@ -183,31 +188,42 @@ def mech_windows(s: Signals, n_win: int = WINDOW, m: int = SUBSTEPS, cogging_per
     quant = {"iq": iq_q, "w": w_q, "tanh": np.tanh(w_q / coulomb_band),
              "sin": np.sin(harm * th_q), "cos": np.cos(harm * th_q),
              # for the generic basis only
-             "w2": w_q * np.abs(w_q) / 40.0, "sin1": np.sin(th_q), "cos1": np.cos(th_q), "iqabs": np.abs(iq_q)}
-    dt = ts / m
-    k = np.arange(0, n - n_win - 1)
-    ok = np.ones(len(k), bool)
-    bad = ~s.valid
-    if bad.any():
-        cb = np.r_[0, np.cumsum(bad)]
-        ok = (cb[k + n_win + 2] - cb[k]) == 0
-    k = k[ok]
+             "w2": w_q * np.abs(w_q) / 40.0, "sin1": np.sin(th_q), "cos1": np.cos(th_q)}
     # the speed loop answers the cogging ripple with a current ripple at the cogging frequency; the
     # 100 Hz snapshots of iq alias it, and their interpolation integrates it wrongly: two sample-based
     # columns (the snapshots' share of that ripple, interpolated like iq) absorb it
     for name, f in (("rip_s", np.sin), ("rip_c", np.cos)):
         x = f(harm * s.theta) / np.maximum(np.abs(s.we), 20.0)
         quant[name] = x[:-1, None] + (x[1:] - x[:-1])[:, None] * tau
+    dt = ts / m
+    last = n - 1 - (n_win + R - 1)          # the window's last interval is k+N+R-1 <= n-2
+    k = np.arange(0, max(0, last))
+    ok = np.ones(len(k), bool)
+    bad = ~s.valid
+    if bad.any():
+        cb = np.r_[0, np.cumsum(bad)]
+        ok = (cb[k + n_win + R + 1] - cb[k]) == 0
+    k = k[ok]
+    j_idx = np.arange(n - 1)
     out = {}
     for name, q in quant.items():
         i0 = q.sum(1) * dt
         iup = (q * tau).sum(1) * dt
         c0 = np.r_[0.0, np.cumsum(i0)]
-        mid = c0[k + n_win] - c0[k + 1]         # intervals k+1 .. k+N-1
-        out[name] = iup[k] + mid + (i0[k + n_win] - iup[k + n_win])
-    dW = w_bar[k + n_win] - w_bar[k]
-    cj = np.r_[0, np.cumsum(s.jump)]
-    settled = (cj[k + n_win + 1] - cj[k]) == 0
+        cj = np.r_[0.0, np.cumsum(j_idx * i0)]
+        cu = np.r_[0.0, np.cumsum(iup)]
+        # ramp up: sum_{m<R} ((j-k) i0_j + iup_j) / R over j = k..k+R-1
+        up = ((cj[k + R] - cj[k]) - k * (c0[k + R] - c0[k]) + (cu[k + R] - cu[k])) / R
+        # flat: j = k+R .. k+N-1
+        flat = c0[k + n_win] - c0[k + R]
+        # ramp down: sum ((R - (j-k-N)) i0_j - iup_j) / R over j = k+N .. k+N+R-1
+        a0, a1 = k + n_win, k + n_win + R
+        down = (R * (c0[a1] - c0[a0]) - ((cj[a1] - cj[a0]) - a0 * (c0[a1] - c0[a0])) - (cu[a1] - cu[a0])) / R
+        out[name] = up + flat + down
+    wR = (s.theta_u[R:] - s.theta_u[:-R]) / (R * ts * p)
+    dW = wR[k + n_win] - wR[k]
+    cjmp = np.r_[0, np.cumsum(s.jump)]
+    settled = (cjmp[k + n_win + R] - cjmp[k]) == 0
     return MechWindows(k, dW, settled, out)
 
 
@@ -357,12 +373,14 @@ class Problem:
         self.scale_el = None   # robust scales fixed by the baseline fit (set_scales); None = re-estimate
         self.scale_me = None
         self.z_ref = None      # (Rs, Ls) turning every model's voltage residual into current (the baseline's)
+        self.j_ref = None      # J per recording turning every model's impulse residual into speed (the baseline's)
 
     def set_scales(self):
         """Fix the robust scales at the calibrated baseline's, so every candidate's loss is comparable."""
         self.scale_el = self.scale_me = None
         m = self.fit(())
         self.z_ref = (m.rs, m.ls)
+        self.j_ref = list(m.j)
         self.scale_el = max(m.scale_el, SCALE_FLOOR_EL_V)
         self.scale_me = max(m.scale_me, SCALE_FLOOR_ME_RAD_S)
         return m
@@ -512,12 +530,13 @@ class Problem:
         out = []
         for r, mw in enumerate(self.mw):
             j = m.j[r] if r < len(m.j) else NOMINAL.j_total_kgm2
+            jr = self.j_ref[r] if self.j_ref is not None else j
             pred = j * mw.dW
             for e in m.effects:
                 if e in ME_ALL:
                     for c, x in zip(mech_columns(mw, e), m.coef[e]):
                         pred = pred + x * c
-            res = (kt * mw.I["iq"] - b_nom * mw.I["w"] - pred) / j * RPM_PER_RAD_S
+            res = (kt * mw.I["iq"] - b_nom * mw.I["w"] - pred) / jr * RPM_PER_RAD_S
             out.append(res)
         return out
 

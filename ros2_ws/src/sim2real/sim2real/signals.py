@@ -5,6 +5,9 @@
   The lab drive logs its *extrapolated* angle (last encoder capture + held speed x time), corrected by
   up to ~2 rad when a capture arrives: detected (the increments equal the held speed x Ts) and
   replaced by the shape-preserving interpolation through the samples right after each correction.
+  A noisy angle (robust spread of its second difference > 0.02 rad; the lab's is 0.05-0.15 rad) gets
+  its speed from a +-2 sample difference, and the torque balance averages the window-edge speeds over
+  5 samples (errors in a regressor bias the fitted inertia towards zero).
 * Rotor-frame (encoder-frame) current and voltage. The logged voltage is turned forward by
   we * TD0: the simulator computes a PWM period's command at the period's first angle and holds it
   while the rotor turns, so the voltage acting on the rotor frame leads the logged one by half a PWM
@@ -28,6 +31,7 @@ from bldc_core.units import RAD_S_PER_RPM
 TD0_S = float(SimParams().current_pi.ts_s) / 2.0
 POLE_PAIRS = SimParams().motor.pole_pairs
 JUMP_MIN_A = 0.1
+ANGLE_NOISE_RAD = 0.02
 
 
 @dataclass
@@ -120,7 +124,18 @@ def prepare(rec, pole_pairs: int = POLE_PAIRS, td0_s: float = TD0_S) -> Signals:
     if extrap:
         th_u = _reconstruct_angle(t, th_u, d, adv[:-1], adv[1:])
         th = th_u
-    we = np.gradient(th_u, t) if n > 2 else np.zeros(n)
+    # angle noise: robust spread of the second difference (the simulator's: < 0.01 rad; the lab's
+    # encoder angle: 0.05-0.15 rad). A noisy angle gets a wider difference for the speed
+    d2 = np.diff(th_u, 2) if n > 3 else np.zeros(1)
+    angle_noise = 1.4826 * float(np.median(np.abs(d2 - np.median(d2))))
+    span = 2 if angle_noise > ANGLE_NOISE_RAD else 1
+    if n > 2 * span + 1:
+        we = np.empty(n)
+        we[span:-span] = (th_u[2 * span:] - th_u[:-2 * span]) / (t[2 * span:] - t[:-2 * span])
+        we[:span] = (th_u[span] - th_u[0]) / (t[span] - t[0])
+        we[-span:] = (th_u[-1] - th_u[-1 - span]) / (t[-1] - t[-1 - span])
+    else:
+        we = np.gradient(th_u, t) if n > 2 else np.zeros(n)
     rot = np.exp(-1j * th)
     i = i_ab * rot
     v = v_ab * rot * np.exp(1j * we * td0_s)
@@ -147,5 +162,6 @@ def prepare(rec, pole_pairs: int = POLE_PAIRS, td0_s: float = TD0_S) -> Signals:
     settled = valid & ~np.r_[False, jump] & ~np.r_[jump, False]
     return Signals(getattr(rec, "name", "recording"), ts, t, th, th_u, we, w_enc, i_ab, v_ab, i, v, valid,
                    settled, jump, idle, event, pole_pairs,
-                   meta={"jump_threshold_a": thr, "angle_extrapolated": bool(extrap),
+                   meta={"jump_threshold_a": thr, "angle_extrapolated": bool(extrap), "angle_noise_rad": angle_noise,
+                         "speed_ramp_samples": 5 if angle_noise > ANGLE_NOISE_RAD else 1,
                          "angle_correction_rms_rad": float(np.sqrt(np.mean((th_log - th_u) ** 2)))})

@@ -107,7 +107,10 @@ def run_scenario(name, spec, work, env) -> dict:
             if procs["bridge"].poll() is not None:
                 break
             time.sleep(0.1)
+        cpu0 = {k: _cpu_s(p.pid) for k, p in procs.items()}
+        t_cpu = time.monotonic()
         time.sleep(spec["duration"])
+        cpu = {k: round(100.0 * (_cpu_s(p.pid) - cpu0[k]) / (time.monotonic() - t_cpu), 1) for k, p in procs.items()}
         est_alive = procs["est"].poll() is None if "est" in procs else None
         bridge_alive = procs["bridge"].poll() is None
         rc_bridge = _stop(procs["bridge"])
@@ -123,12 +126,24 @@ def run_scenario(name, spec, work, env) -> dict:
     if not os.path.exists(bridge_stats):
         raise RuntimeError(f"bridge wrote no stats (rc {rc_bridge}): {bridge_log[-3000:]}")
     out = analyse(name, emu_rec, sub_rec, bridge_stats)
-    out.update(bridge_alive_at_end=bridge_alive, bridge_rc=rc_bridge, bridge_started_wall=t_bridge)
+    out.update(bridge_alive_at_end=bridge_alive, bridge_rc=rc_bridge, bridge_started_wall=t_bridge,
+               cpu_pct_of_one_core={{"sub": "subscriber", "emu": "emulator", "est": "estimator"}.get(k, k): v
+                                    for k, v in cpu.items()})
     if est_alive is not None:
         out["estimator"] = {"alive_at_end": est_alive, **out.pop("_estimates")}
     else:
         out.pop("_estimates")
     return out
+
+
+def _cpu_s(pid) -> float:
+    """CPU seconds (user + system) of a running process, from /proc (0 when it is gone)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return 0.0
 
 
 def _raw_of(values: np.ndarray, sc: Scaling) -> np.ndarray:
