@@ -119,6 +119,7 @@ class Recorder(Node):
         self.extra = [t for t in opt["topics"] if t]
         self.queried: dict[str, dict] = {}
         self._pending: dict[str, object] = {}
+        self._param_clients: dict[str, object] = {}
         self.create_timer(min(0.05, max(opt["flush_interval_s"] / 2, 0.005)), self._poll)
         self.create_timer(1.0, self._discover)
         self.diag_pub = None
@@ -184,7 +185,7 @@ class Recorder(Node):
         for name in self.opt["query_nodes"]:
             if not name or name in self.queried or name in self._pending or name not in present:
                 continue
-            client = AsyncParameterClient(self, name)
+            client = self._param_clients.get(name) or self._param_clients.setdefault(name, AsyncParameterClient(self, name))
             if not client.services_are_ready():
                 continue
             self._pending[name] = client
