@@ -84,3 +84,17 @@ def test_write_csv_atomic_round_trip(tmp_path):
     back = read_csv(out)
     assert np.allclose(back["omega"], cols["omega"])
     assert not list(tmp_path.glob("*.part"))
+
+
+def test_decimator_stays_on_the_grid_for_hours_of_wall_clock_stamps():
+    from bldc_core.estimator import Decimator
+
+    d = Decimator(0.01)
+    t0 = 1_797_000_000.0  # wall-clock stamps (s since 1970)
+    # 70 minutes of a 1 kHz stream
+    sel = [k for k in range(4_200_000) if d.accept(t0 + k * 1e-3)]
+    assert sel[:3] == [0, 10, 20] and len(sel) == 420_000
+    assert all(k % 10 == 0 for k in sel)
+    # a late sample keeps the stream going, a jump back re-locks
+    d.reset()
+    assert d.accept(0.0) and not d.accept(0.001) and d.accept(0.0105) and d.accept(0.02) and d.accept(0.005)

@@ -49,19 +49,26 @@ class Decimator:
 
     def __init__(self, period_s: float = 0.01, tol_s: float = 0.0005):
         self.period_s, self.tol_s = float(period_s), float(tol_s)
-        self._next = None
+        self.reset()
 
     def reset(self) -> None:
-        self._next = None
+        self._anchor = None  # slot k is at anchor + k * period: no float error piles up over hours
+        self._k = 0
+
+    def _lock(self, t_s: float) -> bool:
+        self._anchor, self._k = t_s, 1
+        return True
 
     def accept(self, t_s: float) -> bool:
-        if self._next is None or t_s < self._next - self.period_s or t_s > self._next + 10 * self.period_s:
-            self._next = t_s + self.period_s
-            return True
-        if t_s >= self._next - self.tol_s:
-            self._next += self.period_s
-            if t_s >= self._next - self.tol_s:  # late sample: keep the grid, skip missed slots
-                self._next = t_s + self.period_s
+        if self._anchor is None:
+            return self._lock(t_s)
+        nxt = self._anchor + self._k * self.period_s
+        if t_s < nxt - self.period_s or t_s > nxt + 10 * self.period_s:  # jumped: re-lock
+            return self._lock(t_s)
+        if t_s >= nxt - self.tol_s:
+            self._k += 1
+            if t_s >= self._anchor + self._k * self.period_s - self.tol_s:  # late sample: skip missed slots
+                return self._lock(t_s)
             return True
         return False
 

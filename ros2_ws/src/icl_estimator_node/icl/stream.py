@@ -127,6 +127,7 @@ class IclEstimator:
             self._fwd = _onnx_forward(path, self.model)
         else:
             raise ValueError(f"unknown backend {backend!r}; choose auto, numpy, torch or onnx")
+        self._fwd(np.zeros((self.context, self.model.cfg.n_in), np.float32))  # first call allocates: not on a live sample
         self.reset()
 
     def reset(self) -> None:

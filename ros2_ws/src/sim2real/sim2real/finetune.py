@@ -85,7 +85,7 @@ def real_rmse(model, norm, recs, tau_s: float) -> dict:
 
 
 def finetune(effect: str | None, params: dict, val_recs, holdout_recs, steps: int = 1500, n_traj: int = 600,
-             seed: int = 0, lr: float = 3e-4, checkpoint=None, out_path=None, log=print, threads: int = 2) -> dict:
+             seed: int = 0, lr: float = 3e-4, checkpoint=None, out_path=None, log=print, threads: int = 1) -> dict:
     import torch
 
     from icl.features import target, window_features
@@ -161,9 +161,14 @@ def finetune(effect: str | None, params: dict, val_recs, holdout_recs, steps: in
 def estimator_gap(effect: str, params: dict, val_recs, holdout_recs, steps: int = 1500, n_traj: int = 600,
                   seed: int = 0, out_dir=None, log=print, control: bool = True) -> dict:
     """Shipped checkpoint vs fine-tuned with the effect vs fine-tuned without it (control)."""
+    import torch
+
     from icl.stream import default_checkpoint
     from icl.train import load_checkpoint
 
+    # one thread: on a shared 2-core machine torch's thread pool spins against the other jobs
+    # (a 200-step rollout went from 0.25 s to 50 s with 2 threads)
+    torch.set_num_threads(1)
     model, norm, meta = load_checkpoint(default_checkpoint("low"))
     tau = float(meta.get("output_tau_s", 0.0))
     shipped = {"val_rmse_rpm": float(np.mean(list(real_rmse(model, norm, val_recs, tau).values()))),
