@@ -66,11 +66,20 @@ def test_onnx_matches_torch(shipped, tmp_path):
 
 def test_stream_equals_batch_rollout_and_handles_bad_input(shipped, validation_file):
     rec = read_csv(validation_file).slice(0, 300)
-    est = IclEstimator(shipped)
+    est = IclEstimator(shipped, output_tau_s=0.0)
     out = run_estimator(est, rec)
     model, norm, _ = load_checkpoint(shipped)
     batch = rollout(model, *(rec[s][None] for s in ("ia", "ib", "va", "vb")), norm)[0]
     assert np.abs(out - batch).max() < 1e-2
+    # the published estimate is the raw one through the checkpoint's first-order low-pass
+    tau = IclEstimator(shipped).output_tau_s
+    assert tau > 0
+    smooth = run_estimator(IclEstimator(shipped), rec)
+    a = 0.01 / (0.01 + tau)
+    expect = np.zeros_like(out)
+    for k in range(len(out)):
+        expect[k] = (expect[k - 1] if k else 0.0) + a * (out[k] - (expect[k - 1] if k else 0.0))
+    assert np.abs(smooth - expect).max() < 1e-6
     est.reset()
     flags = [est.step(Sample(k * 0.01, 0.1, 0.0, 0.01, 0.0)).valid for k in range(12)]
     assert flags[:9] == [False] * 9 and all(flags[9:])

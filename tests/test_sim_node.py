@@ -168,7 +168,7 @@ def test_node_streams_samples_and_follows_speed_ref(ctx, ros_env):
     from std_msgs.msg import Float64
 
     from bldc_core import rosqos
-    from bldc_sim_node.node import make_executor
+    from bldc_core.estimator_node import make_executor
 
     node = rclpy.create_node("test_sim_node_client", context=ctx)
     got = []

@@ -79,28 +79,32 @@ def make_executor(context=None):
         return SingleThreadedExecutor(context=context)
 
 
-def run(node_factory, args=None, prog="node") -> int:
-    """rclpy.init, build, spin until Ctrl-C / shutdown, clean up; a bad parameter exits 2 with its message."""
+def run(node_factory, args=None, prog="node", until=None, finish=None, errors=()) -> int:
+    """rclpy.init, build, spin until Ctrl-C / shutdown / `until(node)`, then `finish(node)` (exit code,
+    default 0) and clean up; a bad parameter (or one of `errors`) exits 2 with its message."""
     from rclpy.exceptions import ParameterException
 
     rclpy.init(args=args)
     try:
         node = node_factory()
-    except (ValueError, FileNotFoundError, ParameterException) as exc:
+    except (ValueError, FileNotFoundError, ParameterException, *errors) as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         rclpy.try_shutdown()
         return 2
     executor = make_executor()
     executor.add_node(node)
+    code = 0
     try:
         # spin_once in a loop: EventsExecutor.spin() (rclpy 7.1.6) burns a core while idle and does
         # not return on shutdown (measured: 0.1 % vs ~80 % CPU with no input)
-        while rclpy.ok():
+        while rclpy.ok() and not (until and until(node)):
             executor.spin_once(timeout_sec=0.1)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
+        if finish is not None:
+            code = finish(node) or 0
         executor.shutdown()
         node.destroy_node()
         rclpy.try_shutdown()
-    return 0
+    return code

@@ -175,7 +175,7 @@ def count_main(argv=None) -> int:
     from sensor_msgs.msg import JointState
 
     from bldc_core import rosqos, topics
-    from .node import make_executor
+    from bldc_core.estimator_node import make_executor
 
     cap = a.expect + 10000
     recv = np.zeros(cap, np.int64)

@@ -14,11 +14,10 @@ import sys
 import time
 
 import rclpy
-from rclpy.exceptions import ParameterException
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 
 from bldc_core import msgconv, rosparams, rosqos, topics
+from bldc_core.estimator_node import run
 from bldc_core.params import SimParams, params_from_mapping
 from bldc_sim.effects import Effects, effects_from_mapping
 from bldc_sim.stream import CatchUpPacer, SimStream
@@ -134,39 +133,16 @@ def clock_msg(t_ns: int):
     return Clock(clock=msgconv.stamp_from_ns(t_ns))
 
 
-def make_executor(context=None):
-    """EventsExecutor (half the CPU of SingleThreadedExecutor at 1 kHz) where rclpy has it."""
-    try:
-        from rclpy.experimental import EventsExecutor
-        return EventsExecutor(context=context)
-    except ImportError:  # rclpy before Jazzy
-        from rclpy.executors import SingleThreadedExecutor
-        return SingleThreadedExecutor(context=context)
+def _finish(node) -> int:
+    if node.done and rclpy.ok():  # let reliable subscribers fetch the tail before exiting
+        from rclpy.duration import Duration
+        node.pub.wait_for_all_acked(Duration(seconds=2.0))
+    node.get_logger().info(node.summary())
+    return 0
 
 
 def main(args=None) -> int:
-    rclpy.init(args=args)
-    try:
-        node = SimNode()
-    except (ValueError, ParameterException) as exc:
-        print(f"sim_node: error: {exc}", file=sys.stderr)
-        rclpy.try_shutdown()
-        return 2
-    executor = make_executor()
-    executor.add_node(node)
-    try:
-        while rclpy.ok() and not node.done:
-            executor.spin_once(timeout_sec=0.1)
-        if node.done:  # let reliable subscribers fetch the tail before exiting
-            from rclpy.duration import Duration
-            node.pub.wait_for_all_acked(Duration(seconds=2.0))
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    node.get_logger().info(node.summary())
-    executor.shutdown()
-    node.destroy_node()
-    rclpy.try_shutdown()
-    return 0
+    return run(SimNode, args, "sim_node", until=lambda n: n.done, finish=_finish)
 
 
 if __name__ == "__main__":

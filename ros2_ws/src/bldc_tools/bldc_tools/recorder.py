@@ -20,8 +20,6 @@ import sys
 import time
 from datetime import datetime, timezone
 
-import rclpy
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 
 from bldc_core import rosparams, rosqos, topics
@@ -262,39 +260,23 @@ class Recorder(Node):
         return f"{'aborted' if self.failed else 'closed'} {w.path}: {w.message_count} messages ({counts})"
 
 
-def main(args=None) -> int:
-    from rclpy.exceptions import ParameterException
-
-    from bldc_core.estimator_node import make_executor
-
-    rclpy.init(args=args)
+def _finish(node) -> int:
     try:
-        node = Recorder()
-    except (ValueError, bagmod.BagError, ParameterException) as exc:
-        print(f"recorder: error: {exc}", file=sys.stderr)
-        rclpy.try_shutdown()
-        return 2
-    executor = make_executor()
-    executor.add_node(node)
-    try:
-        while rclpy.ok() and not node.stop:
-            executor.spin_once(timeout_sec=0.1)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        try:
-            summary = node.close()
-        except bagmod.BagError as exc:
-            node.failed = node.failed or str(exc)
-            summary = f"recorder: error: {exc}"
-        print(summary, file=sys.stderr if node.failed else sys.stdout, flush=True)
-        executor.shutdown()
-        node.destroy_node()
-        rclpy.try_shutdown()
+        summary = node.close()
+    except bagmod.BagError as exc:
+        node.failed = node.failed or str(exc)
+        summary = f"recorder: error: {exc}"
+    print(summary, file=sys.stderr if node.failed else sys.stdout, flush=True)
     if node.failed:
         print(f"recorder: error: {node.failed}", file=sys.stderr)
         return 1
     return 0
+
+
+def main(args=None) -> int:
+    from bldc_core.estimator_node import run
+
+    return run(Recorder, args, "recorder", until=lambda n: n.stop, finish=_finish, errors=(bagmod.BagError,))
 
 
 if __name__ == "__main__":

@@ -126,6 +126,21 @@ def _param_error(cls, true: dict, fitted: dict) -> float | None:
     return abs(fitted.get(key, 0.0) - true[key]) / abs(true[key])
 
 
+def where_summary(result: dict) -> dict:
+    """Where the unexplained residual lies: the channel with the most structure, its regions that carry
+    the most excess share (energy share minus sample share) and its dominant frequency component."""
+    st = result.get("structured_residual", {})
+    ch = max(st, key=st.get) if st else "current"
+    regs = [w for w in result["where"] if w["channel"] == ch and w["kind"] not in ("frequency", "time")]
+    regs.sort(key=lambda w: -(w["share"] - w.get("sample_share", 0)))
+    freq = [w for w in result["where"] if w["channel"] == ch and w["kind"] == "frequency"]
+    top_f = max(freq, key=lambda w: w["share"]) if freq else None
+    return {"channel": ch, "structured_share": st.get(ch),
+            "regions": [f"{w['kind']}={w['region']} ({w['share']:.0%} of energy, {w['sample_share']:.0%} of samples)"
+                        for w in regs[:2]],
+            "frequency": f"{top_f['region']} ({top_f['share']:.0%})" if top_f else None}
+
+
 def run_benchmark(n_per_class: int = 4, seed: int = 0, log=None) -> dict:
     """Simulate, diagnose blind (with the true effect among the candidates and without), score."""
     from .diagnose import decide, run_diagnosis
@@ -155,7 +170,7 @@ def run_benchmark(n_per_class: int = 4, seed: int = 0, log=None) -> dict:
             cands = [x for x in CANDIDATES if x != c["cls"]]
             d2 = decide(internal["entries"], internal["pm"], cands, internal["g_base"], internal["structure"])
             row["removed"] = {"verdict": d2["verdict"], "confidence": d2["confidence"],
-                              "best_partial": d2["best_partial"]}
+                              "best_partial": d2["best_partial"], "where": where_summary(r)}
         rows.append(row)
         if log:
             log(f"case {c['id']:3d} {c['cls']:18s} -> {r['verdict']:18s} ({r['wall_s']:.1f} s)"
