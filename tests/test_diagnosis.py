@@ -12,7 +12,7 @@ import pytest
 
 from bldc_core.recording import Recording, write_csv
 from sim2real.diagnose import decide, run_diagnosis, to_json
-from sim2real.effects_fit import CANDIDATES, ELECTRICAL, MECHANICAL, Problem, gap_of
+from sim2real.effects_fit import CANDIDATES, ELECTRICAL, MECHANICAL
 from sim2real.localise import harmonic_shares
 from sim2real.signals import prepare
 from sim2real.withheld import CLASSES, _param_error, make_cases

@@ -28,8 +28,7 @@ import time
 
 import numpy as np
 
-from .effects_fit import (CANDIDATES, CHANNEL, ELECTRICAL, GENERIC_EL, GENERIC_ME, MECHANICAL, N_PARAMS, NOMINAL,
-                          WINDOW, Model, Problem, gap_of)
+from .effects_fit import CANDIDATES, CHANNEL, GENERIC_EL, GENERIC_ME, N_PARAMS, NOMINAL, WINDOW, Model, Problem, gap_of
 from .signals import prepare
 
 BIC_MIN = 5.0
@@ -189,7 +188,6 @@ def run_diagnosis(fit_recs, holdout_recs=(), candidates=CANDIDATES, noise: str |
     else:
         structure = {ch: round(_shrink(g_base, g_gen[ch], ch), 4) for ch in ("current", "speed")}
     dec = decide(entries, pm, candidates, g_base, structure)
-    structured = max(structure.values()) > STRUCTURE_MAX
     # --- how far: the verdict and the top few supported effects combined
     gap = {"fit": {"nominal": _gap_brief(g_nom), "calibrated": _gap_brief(g_base)}}
     if ph is not None:

@@ -388,7 +388,7 @@ class Problem:
     # --- electrical -----------------------------------------------------------------------------
     def _el_design(self, effects, rs, ls, psi, band, td, frozen: Model | None):
         """Stacked design over recordings: columns [base(3), noise(0/2), effects...], y."""
-        A_all, y_all, names = [], [], []
+        A_all, y_all = [], []
         for s in self.sigs:
             y = _y_el(s, td)
             cols = base_columns(s) + (noise_columns(s) if self.noise else [])

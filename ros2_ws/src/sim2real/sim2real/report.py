@@ -96,7 +96,6 @@ def write_report(result: dict, out_dir) -> list[str]:
         x = np.arange(len(keys))
         ax.bar(x - 0.2, [sp0[ch][k] for k in keys], 0.4, label="calibrated")
         if sp1 is not None and ch in sp1:
-            tot0 = 1.0
             ax.bar(x + 0.2, [sp1[ch].get(k, 0) for k in keys], 0.4, label=f"+ {result['verdict']} (own total)")
         ax.set_xticks(x, keys, rotation=60, ha="right", fontsize=7)
         ax.set_ylabel("share of residual energy")
