@@ -119,6 +119,47 @@ def load_checkpoint(path):
     return model, Normalisation(**ck["normalisation"]), ck
 
 
+def sample_batch(rng, sig, truth, truth_prev, norm, c, b, fb_noise_rpm, fb_bias_rpm, fb_alias_prob=0.0,
+                 fb_roll=None, roll_idx=None, nb_roll=0):
+    """A batch of windows (x, y): the fed-back input is the true previous speed with per-window noise,
+    bias (and, for the high-speed model, alias-branch offsets); the first `nb_roll` windows instead
+    carry the model's own closed-loop estimates `fb_roll` of trajectories `roll_idx`."""
+    n, t = truth.shape
+    ii = rng.integers(0, n, b)
+    kk = rng.integers(0, t, b)
+    if nb_roll:
+        ri = rng.integers(0, len(roll_idx), nb_roll)
+        ii[:nb_roll] = roll_idx[ri]
+    win = kk[:, None] + np.arange(c)[None, :]
+    parts = [sig[s][ii[:, None], win] for s in SIGNALS]
+    fb = truth_prev[ii[:, None], win].copy()
+    fb += rng.normal(0, 1, (b, 1)) * fb_bias_rpm + rng.normal(0, 1, (b, c)) * rng.uniform(0, fb_noise_rpm, (b, 1))
+    if fb_alias_prob > 0:  # above the alias limit a wrong branch looks right to the phase: learn to leave it
+        branch = 60.0 / (mcfg_pole_pairs(norm) * norm.ts_s)
+        fb += ((rng.random(b) < fb_alias_prob) * rng.choice([-1.0, 1.0], b) * branch)[:, None]
+    if nb_roll:
+        fb[:nb_roll] = fb_roll[ri[:, None], win[:nb_roll]]
+    fb[win < c - 1] = 0.0  # history before the start is the zero padding, as at inference
+    return torch.from_numpy(window_features(*parts, fb, norm)), torch.from_numpy(target(truth[ii, kk], norm))
+
+
+def optimise_step(model, opt, x, y) -> "torch.Tensor":
+    model.train()
+    loss = torch.nn.functional.mse_loss(model(x)[:, 0], y)
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+    opt.step()
+    return loss
+
+
+def rollout_feedback(model, data: dict, norm, c: int, idx=None):
+    """The model's own closed-loop estimates over trajectories, shifted to be step j's fed-back input."""
+    sel = (lambda a: a) if idx is None else (lambda a: a[idx])
+    est = rollout(model, *(sel(data[s]) for s in SIGNALS), norm)
+    return pad_history(np.concatenate([np.zeros((est.shape[0], 1)), est[:, :-1]], axis=1), c)
+
+
 def mcfg_pole_pairs(norm: Normalisation) -> int:
     return norm.demodulate_pole_pairs or 7
 
@@ -180,38 +221,13 @@ def train(cfg: TrainConfig, out_path, resume=None, log=print):
     while step < cfg.steps:
         if step >= cfg.rollout_from and (fb_roll is None or (step - cfg.rollout_from) % cfg.rollout_every == 0):
             roll_idx = rng.choice(n, min(n, cfg.rollout_trajectories), replace=False)
-            est = rollout(model, *(train_set[s][roll_idx] for s in SIGNALS), norm)
-            fb_roll = pad_history(np.concatenate([np.zeros((len(roll_idx), 1)), est[:, :-1]], axis=1), c)
-            model.train()
+            fb_roll = rollout_feedback(model, train_set, norm, c, roll_idx)
         for g in opt.param_groups:
             g["lr"] = _lr(cfg, step)
-        b = cfg.batch
-        use_roll = fb_roll is not None
-        nb_roll = b // 2 if use_roll else 0
-        ii = rng.integers(0, n, b)
-        kk = rng.integers(0, t, b)
-        if nb_roll:
-            ri = rng.integers(0, len(roll_idx), nb_roll)
-            ii[:nb_roll] = roll_idx[ri]
-        win = kk[:, None] + np.arange(c)[None, :]
-        parts = [sig[s][ii[:, None], win] for s in SIGNALS]
-        fb = truth_prev[ii[:, None], win].copy()
-        fb += rng.normal(0, 1, (b, 1)) * cfg.fb_bias_rpm + rng.normal(0, 1, (b, c)) * rng.uniform(0, cfg.fb_noise_rpm, (b, 1))
-        if cfg.fb_alias_prob > 0:  # above the alias limit a wrong branch looks right to the phase: learn to leave it
-            branch = 60.0 / (mcfg_pole_pairs(norm) * norm.ts_s)
-            off = (rng.random(b) < cfg.fb_alias_prob) * rng.choice([-1.0, 1.0], b) * branch
-            fb += off[:, None]
-        if nb_roll:
-            fb[:nb_roll] = fb_roll[ri[:, None], win[:nb_roll]]
-        fb[win < c - 1] = 0.0  # history before the start is the zero padding, as at inference
-        x = torch.from_numpy(window_features(*parts, fb, norm))
-        y = torch.from_numpy(target(truth[ii, kk], norm))
-        model.train()
-        loss = torch.nn.functional.mse_loss(model(x)[:, 0], y)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
-        opt.step()
+        nb_roll = cfg.batch // 2 if fb_roll is not None else 0
+        x, y = sample_batch(rng, sig, truth, truth_prev, norm, c, cfg.batch, cfg.fb_noise_rpm, cfg.fb_bias_rpm,
+                            cfg.fb_alias_prob, fb_roll, roll_idx, nb_roll)
+        loss = optimise_step(model, opt, x, y)
         step += 1
         bar.update(1)
         if step % 50 == 0:

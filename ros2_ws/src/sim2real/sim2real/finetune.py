@@ -88,10 +88,9 @@ def finetune(effect: str | None, params: dict, val_recs, holdout_recs, steps: in
              seed: int = 0, lr: float = 3e-4, checkpoint=None, out_path=None, log=print, threads: int = 1) -> dict:
     import torch
 
-    from icl.features import target, window_features
-    from icl.infer import pad_history, rollout
+    from icl.infer import pad_history
     from icl.stream import default_checkpoint
-    from icl.train import TrainConfig, load_checkpoint, save_checkpoint
+    from icl.train import TrainConfig, load_checkpoint, optimise_step, rollout_feedback, sample_batch, save_checkpoint
 
     torch.set_num_threads(threads)
     torch.manual_seed(seed)
@@ -112,31 +111,15 @@ def finetune(effect: str | None, params: dict, val_recs, holdout_recs, steps: in
     best_state = {k: v.clone() for k, v in model.state_dict().items()}
     history = [{"step": 0, "val_rmse_rpm": best["score"]}]
     fb_roll = None
+    all_idx = np.arange(n)
     batch, eval_every, roll_every = 256, max(100, steps // 6), max(200, steps // 4)
     for step in range(1, steps + 1):
         if step % roll_every == 1:
-            est = rollout(model, *(data[s] for s in ("ia", "ib", "va", "vb")), norm)
-            fb_roll = pad_history(np.concatenate([np.zeros((n, 1)), est[:, :-1]], axis=1), c)
-            model.train()
+            fb_roll = rollout_feedback(model, data, norm, c)
         for g in opt.param_groups:
             g["lr"] = lr * 0.5 * (1 + math.cos(math.pi * step / steps))
-        ii = rng.integers(0, n, batch)
-        kk = rng.integers(0, t, batch)
-        win = kk[:, None] + np.arange(c)[None, :]
-        parts = [sig[s][ii[:, None], win] for s in ("ia", "ib", "va", "vb")]
-        fb = truth_prev[ii[:, None], win].copy()
-        fb += rng.normal(0, 1, (batch, 1)) * 20.0 + rng.normal(0, 1, (batch, c)) * rng.uniform(0, 30.0, (batch, 1))
-        h = batch // 2
-        fb[:h] = fb_roll[ii[:h, None], win[:h]]
-        fb[win < c - 1] = 0.0
-        x = torch.from_numpy(window_features(*parts, fb, norm))
-        y = torch.from_numpy(target(truth[ii, kk], norm))
-        model.train()
-        loss = torch.nn.functional.mse_loss(model(x)[:, 0], y)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
-        opt.step()
+        x, y = sample_batch(rng, sig, truth, truth_prev, norm, c, batch, 30.0, 20.0, 0.0, fb_roll, all_idx, batch // 2)
+        loss = optimise_step(model, opt, x, y)
         if step % eval_every == 0 or step == steps:
             sc = float(np.mean(list(real_rmse(model, norm, val_recs, tau).values())))
             history.append({"step": step, "val_rmse_rpm": sc, "loss": float(loss.item()),
