@@ -78,6 +78,15 @@ def bench_env() -> dict:
     return env
 
 
+SUMMARY = re.compile(r"sent (\d+) samples; max lag ([\d.]+) ms; dropped after stalls (\d+); "
+                     r"streamed ([\d.]+) s, cpu ([\d.]+) s")
+
+
+def parse_summary(log: str):
+    """The sim node's closing line (SimNode.summary) as a regex match: sent, max lag, dropped, streamed, cpu."""
+    return SUMMARY.search(log)
+
+
 def _wait_rusage(proc, timeout_s, stall=None):
     """Reap a child with os.wait4 to get its own CPU times; kill it after timeout_s.
     stall = (pid, stall_s, every_s): SIGSTOP/SIGCONT that process meanwhile."""
@@ -129,8 +138,7 @@ def cmd_bench(args):
         counted = json.loads(sub.stdout.read().strip().splitlines()[-1])
     except (IndexError, json.JSONDecodeError):
         raise RuntimeError(f"counting subscriber gave no result: {sub.stderr.read()[-2000:]}") from None
-    m = re.search(r"sent (\d+) samples; max lag ([\d.]+) ms; dropped after stalls (\d+); "
-                  r"streamed ([\d.]+) s, cpu ([\d.]+) s", node_log)
+    m = parse_summary(node_log)
     if node.returncode != 0 or not m:
         raise RuntimeError(f"sim node failed (rc {node.returncode}): {node_log[-2000:]}")
     sent, stream_s, stream_cpu = int(m.group(1)), float(m.group(4)), float(m.group(5))

@@ -19,7 +19,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import re
 import signal
 import subprocess
 import sys
@@ -144,8 +143,9 @@ def cmd_pipeline(args) -> int:
         m = json.loads(meter.stdout.read().strip().splitlines()[-1])
     except (IndexError, json.JSONDecodeError):
         raise RuntimeError(f"meter gave no result: {meter.stderr.read()[-2000:]}") from None
-    mm = re.search(r"sent (\d+) samples; max lag ([\d.]+) ms; dropped after stalls (\d+); "
-                   r"streamed ([\d.]+) s, cpu ([\d.]+) s", sim_log)
+    from bldc_sim_node.bench import parse_summary
+
+    mm = parse_summary(sim_log)
     if sim.returncode != 0 or not mm:
         raise RuntimeError(f"sim node failed (rc {sim.returncode}): {sim_log[-2000:]}")
     sent = int(mm.group(1))
