@@ -45,6 +45,25 @@ def main(argv=None) -> int:
         return 0
 
 
+def emit_json(doc, path=None, default=None, echo: bool = True) -> None:
+    """The one way commands hand out JSON: printed (unless `echo` is False and a file was asked for),
+    and written atomically to `path` unless it is None or '-'."""
+    import json
+    import os
+    from pathlib import Path
+
+    text = json.dumps(doc, indent=2, default=default)
+    to_file = path not in (None, "-", "")
+    if echo or not to_file:
+        print(text)
+    if to_file:
+        dest = Path(path)
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        tmp = dest.with_name(dest.name + ".part")
+        tmp.write_text(text + "\n")
+        os.replace(tmp, dest)
+
+
 def parse_assignments(items, what="parameter") -> dict:
     """['motor.rs_ohm=0.3', ...] -> {'motor.rs_ohm': 0.3}, with an error naming the bad item."""
     out = {}

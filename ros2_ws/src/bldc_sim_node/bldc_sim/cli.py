@@ -8,6 +8,8 @@ import time
 
 import numpy as np
 
+from bldc_core.cli import emit_json
+
 
 def register(sub, bench):
     sim = sub.add_parser("sim", help="simulate the motor")
@@ -84,11 +86,7 @@ def cmd_validate(args):
     from .replay import validate
 
     res = validate(args.files, args.figures)
-    text = json.dumps(res, indent=2)
-    print(text)
-    if args.json:
-        with open(args.json, "w") as f:
-            f.write(text + "\n")
+    emit_json(res, args.json)
     return 0
 
 
@@ -115,13 +113,7 @@ def cmd_bench(args):
     out = {"bench": "sim", "trajectories": count, "duration_s": args.duration, "inner_rate_hz": 10000,
            "log_rate_hz": 100, "wall_s": round(wall, 3), "motor_steps_per_s": round(inner_steps / wall),
            "real_time_ratio": round(count * args.duration / wall, 1), "bar_wall_s": 30.0, "pass": wall <= 30.0}
-    text = json.dumps(out, indent=2)
-    if args.json in (None, "-"):
-        print(text)
-    else:
-        with open(args.json, "w") as f:
-            f.write(text + "\n")
-        print(text)
+    emit_json(out, args.json)
     return 0 if out["pass"] else 1
 
 

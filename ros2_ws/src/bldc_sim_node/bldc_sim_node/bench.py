@@ -161,11 +161,9 @@ def cmd_bench(args):
         "load_avg_1min": round(os.getloadavg()[0], 2), "cores": os.cpu_count(),
         "bar_late_or_missing_pct": BAR_PCT, "late_or_missing_pct": round(bad_pct, 4), "pass": bad_pct <= BAR_PCT,
     }
-    text = json.dumps(out, indent=2)
-    if args.json not in (None, "-"):
-        with open(args.json, "w") as f:
-            f.write(text + "\n")
-    print(text)
+    from bldc_core.cli import emit_json
+
+    emit_json(out, args.json)
     return 0 if out["pass"] else 1
 
 

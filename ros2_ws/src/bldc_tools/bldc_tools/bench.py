@@ -27,6 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
+from bldc_core.cli import emit_json
+
 LOSS_BAR_PCT = 0.1
 P99_BAR_MS = 5.0
 RECOVER_BAR_PCT = 99.0
@@ -167,11 +169,7 @@ def cmd_pipeline(args) -> int:
     out["worst_missing_pct"] = worst_loss
     out["worst_p99_latency_ms"] = worst_p99
     out["pass"] = bool(worst_loss <= LOSS_BAR_PCT and worst_p99 <= P99_BAR_MS and m["estimates"])
-    text = json.dumps(out, indent=2)
-    if args.json not in (None, "-"):
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(text + "\n")
-    print(text)
+    emit_json(out, args.json)
     return 0 if out["pass"] else 1
 
 
@@ -374,11 +372,7 @@ def cmd_recorder(args) -> int:
         out["pass"] = bool(lost == 0 and rss_ok and rec.returncode == 0)
     out["load_avg_1min"] = round(os.getloadavg()[0], 2)
     out["cores"] = os.cpu_count()
-    text = json.dumps(out, indent=2)
-    if args.json not in (None, "-"):
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(text + "\n")
-    print(text)
+    emit_json(out, args.json)
     return 0 if out["pass"] else 1
 
 

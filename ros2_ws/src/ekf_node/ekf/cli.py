@@ -84,11 +84,9 @@ def _guard_validation(paths, allow: bool):
 
 
 def _emit(doc: dict, path: str | None = None) -> None:
-    text = json.dumps(doc, indent=2, default=float)
-    print(text)
-    if path not in (None, "-"):
-        Path(path).parent.mkdir(parents=True, exist_ok=True)
-        Path(path).write_text(text + "\n")
+    from bldc_core.cli import emit_json
+
+    emit_json(doc, path, default=float)
 
 
 def evaluate_files(cfg, files) -> dict:

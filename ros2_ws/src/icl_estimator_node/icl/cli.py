@@ -6,6 +6,8 @@ import json
 import time
 from pathlib import Path
 
+from bldc_core.cli import emit_json
+
 
 def register(sub, bench):
     tr = sub.add_parser("train", help="train the transformer on simulated motors (never on real data)")
@@ -77,10 +79,7 @@ def cmd_sim_eval(args):
 
     model, norm, _ = load_checkpoint(args.checkpoint or default_checkpoint("high" if args.high_speed else "low"))
     res = sim_eval(model, norm, args.n, args.high_speed, args.effects)
-    text = json.dumps(res, indent=2)
-    print(text)
-    if args.json:
-        Path(args.json).write_text(text + "\n")
+    emit_json(res, args.json)
     return 0
 
 
@@ -187,8 +186,5 @@ def cmd_bench(args):
            "median_ms": round(float(np.median(t)), 4), "p99_ms": round(float(np.percentile(t, 99)), 4),
            "mean_ms": round(float(t.mean()), 4), "bar_median_ms": 0.3, "bar_p99_ms": 1.0}
     out["pass"] = out["median_ms"] <= 0.3 and out["p99_ms"] <= 1.0
-    text = json.dumps(out, indent=2)
-    print(text)
-    if args.json not in ("-", None):
-        Path(args.json).write_text(text + "\n")
+    emit_json(out, args.json)
     return 0

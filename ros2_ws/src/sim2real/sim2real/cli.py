@@ -45,14 +45,9 @@ def register(sub, bench):
 
 
 def _write(obj, dest):
-    text = json.dumps(obj, indent=2)
-    if dest in (None, "-"):
-        print(text)
-    else:
-        Path(dest).parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(str(dest) + ".part")
-        tmp.write_text(text + "\n")
-        tmp.replace(dest)
+    from bldc_core.cli import emit_json
+
+    emit_json(obj, dest, echo=False)
 
 
 def cmd_diagnose(args):

@@ -349,11 +349,9 @@ def run_bench(args) -> int:
     out = {"bench": "uart", "cores": os.cpu_count(), "load_avg_start": [round(x, 2) for x in load0],
            "load_avg_end": [round(x, 2) for x in os.getloadavg()], "bar_published_pct": BAR_PUBLISHED_PCT,
            "scenarios": results, "pass": all(r.get("pass") for r in results)}
-    text = json.dumps(out, indent=2, default=_plain)
-    if args.json not in (None, "-"):
-        with open(args.json, "w") as f:
-            f.write(text + "\n")
-    print(text)
+    from bldc_core.cli import emit_json
+
+    emit_json(out, args.json, default=_plain)
     return 0 if out["pass"] else 1
 
 
