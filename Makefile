@@ -32,6 +32,7 @@ train: $(STAMP)
 	$(VENV)/bin/bldc icl tune-filter runs/icl_low.pt
 	$(VENV)/bin/bldc icl ship runs/icl_low.pt --kind low
 	$(VENV)/bin/bldc train --config configs/icl_high.json --out runs/icl_high.pt
+	$(VENV)/bin/bldc icl tune-lock runs/icl_high.pt
 	$(VENV)/bin/bldc icl ship runs/icl_high.pt --kind high
 
 clean:

@@ -174,3 +174,91 @@ def test_node_publishes_estimates_from_the_sample_stream(validation_file, monkey
         peer.destroy_node()
     finally:
         rclpy.try_shutdown(context=ctx)
+
+
+def _spinning_phasors(omega_rpm, n, v_mag=20.0, pole_pairs=7, ts_s=0.01):
+    theta = np.cumsum(np.full(n, omega_rpm * 2 * np.pi / 60 * pole_pairs * ts_s))
+    return v_mag * np.exp(1j * theta), 1.0 * np.exp(1j * (theta - 0.3))
+
+
+def test_phase_lock_keeps_the_branch_and_holds_through_a_trip():
+    from icl.phaselock import PhaseLock
+
+    lock = PhaseLock(max_step_rpm=25.0)
+    branch = 2 * lock.alias_limit_rpm
+    assert branch == pytest.approx(60 / (7 * 0.01))
+    v, i = _spinning_phasors(2000.0, 50)
+    rng = np.random.default_rng(3)
+    prev = 1990.0
+    for k in range(1, 50):
+        # a model output one branch off (the failure the lock exists for) or merely noisy
+        model = 2000.0 - branch if k % 7 == 0 else 2000.0 + rng.normal(0, 60)
+        prev = lock.step(model, prev, v[k], v[k - 1], i[k])
+        assert prev == pytest.approx(2000.0, abs=1e-6)
+    # drive off (trip): nothing measured, the estimate is held, and the branch survives the restart
+    assert lock.step(0.0, 2000.0, 0.01 + 0j, v[5], 0.01 + 0j) == 2000.0
+    # below the alias limit the model's output passes untouched
+    assert lock.step(300.0, 310.0, v[2], v[1], i[2]) == 300.0
+    # a speed change larger than half a branch plus max_step in one sample is beyond the lock (documented)
+    v2, _ = _spinning_phasors(2000.0 + 0.6 * branch, 2)
+    assert abs(lock.step(2000.0, 2000.0, v2[1], v2[0], i[1]) - (2000.0 + 0.6 * branch)) > 100
+    with pytest.raises(ValueError, match="phase_lock.max_step_rpm"):
+        PhaseLock(max_step_rpm=-1.0)
+
+
+def test_phase_lock_vectorised_equals_streaming_path():
+    from icl.phaselock import PhaseLock
+
+    lock = PhaseLock(max_step_rpm=50.0)
+    rng = np.random.default_rng(5)
+    n = 400
+    model = rng.uniform(-3000, 3000, n)
+    prev = model + rng.normal(0, 300, n)
+    vn, vp, i_n = (rng.normal(size=n) + 1j * rng.normal(size=n)) * rng.choice([0.1, 5.0, 20.0], (3, n))
+    vec = lock.apply(model, prev, vn, vp, i_n)
+    one = np.array([lock.step(float(a[0]), float(a[1]), complex(a[2]),
+                    complex(a[3]), complex(a[4])) for a in zip(model, prev, vn, vp, i_n)])
+    assert np.allclose(vec, one, atol=1e-9)
+    # every branch of the rule is exercised: untouched, held, locked
+    assert (vec == model).any() and (vec == prev).any() and ((vec != model) & (vec != prev)).any()
+
+
+def test_shipped_high_speed_checkpoint_locks_and_stream_equals_batch():
+    """The shipped high-speed estimator on a short simulated 2000 rpm run: the streaming estimator and
+    the batched rollout agree (same lock, same feedback), and the lock beats the model alone."""
+    from bldc_core.params import sample_params
+    from bldc_sim import simulate
+    from bldc_sim.profiles import random_steps
+    from icl.phaselock import lock_of
+
+    ck = default_checkpoint("high")
+    model, norm, meta = load_checkpoint(ck)
+    lock = lock_of(meta, norm)
+    assert lock is not None and lock.pole_pairs == norm.demodulate_pole_pairs
+    rng = np.random.default_rng(11)
+    res = simulate(sample_params(3, rng), random_steps(3, rng, 6.0, 900.0, 2400.0), seed=1)
+    log, truth = res.log_100hz, res.omega_true_rad_s * 60 / (2 * np.pi)
+    sig = [log[s] for s in ("ia", "ib", "va", "vb")]
+    locked = rollout(model, *sig, norm, lock=lock)
+    alone = rollout(model, *sig, norm)
+    rmse = lambda e: float(np.sqrt(np.mean(e ** 2)))  # noqa: E731
+    assert rmse(locked - truth) < 30.0 and rmse(locked - truth) < rmse(alone - truth)
+    est = IclEstimator(ck, backend="numpy")
+    assert est.lock is not None and IclEstimator(ck, backend="numpy", phase_lock=False).lock is None
+    ia, ib, va, vb = (s[0] for s in sig)
+    stream = np.array([est.step(Sample(k * 0.01, va=va[k], vb=vb[k], ia=ia[k], ib=ib[k])).omega_rad_s
+                       for k in range(len(truth[0]))])
+    assert np.abs(stream * 60 / (2 * np.pi) - locked[0]).max() < 1e-2
+
+
+def test_residual_feedback_head_adds_the_fed_back_estimate_in_every_backend():
+    cfg = ModelConfig(residual_feedback=True)
+    m = SpeedTransformer(cfg).eval()
+    plain = SpeedTransformer(ModelConfig()).eval()
+    plain.load_state_dict(m.state_dict())
+    x = np.random.default_rng(2).normal(size=(16, 10, 5))
+    xt = torch.from_numpy(x.astype(np.float32))
+    with torch.inference_mode():
+        y, y0 = m(xt).numpy(), plain(xt).numpy()
+    assert np.allclose(y - y0, x[:, -1, -1:], atol=1e-5)
+    assert np.abs(NumpyForward(m.state_dict(), cfg)(x) - y).max() < 1e-5

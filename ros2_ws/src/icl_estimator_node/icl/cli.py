@@ -30,8 +30,17 @@ def register(sub, bench):
     se.add_argument("--high-speed", action="store_true", help="250-2500 rpm steps (default 50-400 rpm)")
     se.add_argument("--n", type=int, default=200)
     se.add_argument("--effects", default="lab", choices=("none", "lab"))
+    se.add_argument("--no-lock", action="store_true", help="the model's output alone, without the checkpoint's phase lock")
+    se.add_argument("--seed", type=int, default=None, help="motor draw (default: the held-out test seed)")
     se.add_argument("--json", default=None)
     se.set_defaults(func=cmd_sim_eval)
+
+    tl = icsub.add_parser("tune-lock", help="choose the high-speed phase lock on simulated validation motors")
+    tl.add_argument("checkpoint", help="checkpoint to update in place")
+    tl.add_argument("--n", type=int, default=100, help="validation motors (seed icl.simeval.VALIDATION_SEED)")
+    tl.add_argument("--grid-rpm", default="0,25,50,100,200", help="max_step_rpm values to try")
+    tl.add_argument("--json", default=None)
+    tl.set_defaults(func=cmd_tune_lock)
 
     tf = icsub.add_parser("tune-filter", help="choose the output low-pass time constant on the validation recording")
     tf.add_argument("checkpoint", help="checkpoint to update in place")
@@ -73,13 +82,48 @@ def cmd_train(args):
 
 
 def cmd_sim_eval(args):
-    from .simeval import sim_eval
+    from .phaselock import lock_of
+    from .simeval import HELD_OUT_SEED, sim_eval
     from .stream import default_checkpoint
     from .train import load_checkpoint
 
-    model, norm, _ = load_checkpoint(args.checkpoint or default_checkpoint("high" if args.high_speed else "low"))
-    res = sim_eval(model, norm, args.n, args.high_speed, args.effects)
+    model, norm, meta = load_checkpoint(args.checkpoint or default_checkpoint("high" if args.high_speed else "low"))
+    lock = None if args.no_lock else lock_of(meta, norm)
+    res = sim_eval(model, norm, args.n, args.high_speed, args.effects,
+                   HELD_OUT_SEED if args.seed is None else args.seed, lock=lock)
     emit_json(res, args.json)
+    return 0
+
+
+def cmd_tune_lock(args):
+    import numpy as np
+    import torch
+
+    from .infer import rollout
+    from .phaselock import PhaseLock
+    from .simeval import VALIDATION_SEED, score_eval, simulate_eval_set
+    from .train import load_checkpoint
+
+    model, norm, _ = load_checkpoint(args.checkpoint)
+    if not norm.demodulate_pole_pairs:
+        raise SystemExit(f"{args.checkpoint}: the phase lock is for high-speed (demodulating) checkpoints only")
+    torch.set_num_threads(1)
+    log, truth, profile = simulate_eval_set(args.n, True, seed=VALIDATION_SEED)
+    sig = [log[s] for s in ("ia", "ib", "va", "vb")]
+    table = {"model_only": score_eval(rollout(model, *sig, norm), truth, True)["rmse_rpm"]}
+    for step in (float(x) for x in args.grid_rpm.split(",")):
+        table[step] = score_eval(rollout(model, *sig, norm, lock=PhaseLock.for_model(norm, max_step_rpm=step)),
+                                 truth, True)["rmse_rpm"]
+    best = min((k for k in table if k != "model_only"), key=table.get)
+    lock = PhaseLock.for_model(norm, max_step_rpm=best)
+    ck = torch.load(args.checkpoint, map_location="cpu", weights_only=False)
+    ck["phase_lock"] = {k: v for k, v in lock.to_dict().items() if k not in ("pole_pairs", "ts_s")}
+    ck["phase_lock_tuning"] = {"seed": VALIDATION_SEED, "n_motors": args.n, "profile": profile,
+                               "rmse_rpm_by_max_step_rpm": {str(k): v for k, v in table.items()}}
+    tmp = Path(str(args.checkpoint) + ".part")
+    torch.save(ck, tmp)
+    tmp.replace(args.checkpoint)
+    emit_json({"checkpoint": str(args.checkpoint), "phase_lock": ck["phase_lock"], **ck["phase_lock_tuning"]}, args.json)
     return 0
 
 

@@ -1,5 +1,6 @@
 """Causal inference over whole trajectories, batched over motors: each estimate is fed back as the
-next step's 5th input, exactly as the streaming estimator does one step at a time."""
+next step's 5th input, exactly as the streaming estimator does one step at a time (including the
+high-speed model's phase lock, when given)."""
 
 from __future__ import annotations
 
@@ -16,8 +17,8 @@ def pad_history(x: np.ndarray, context: int) -> np.ndarray:
 
 
 @torch.inference_mode()
-def rollout(model, ia, ib, va, vb, norm: Normalisation, batch: int = 4096) -> np.ndarray:
-    """ia..vb: (n, T) at 100 Hz -> closed-loop estimates (n, T) in rpm."""
+def rollout(model, ia, ib, va, vb, norm: Normalisation, batch: int = 4096, lock=None) -> np.ndarray:
+    """ia..vb: (n, T) at 100 Hz -> closed-loop estimates (n, T) in rpm. `lock`: a `PhaseLock` or None."""
     model.eval()
     c = model.cfg.context
     sig = [pad_history(np.atleast_2d(np.asarray(s, np.float64)), c) for s in (ia, ib, va, vb)]
@@ -28,5 +29,10 @@ def rollout(model, ia, ib, va, vb, norm: Normalisation, batch: int = 4096) -> np
         fb = est[:, k:k + c]  # estimates of steps k-c .. k-1 (token j gets the estimate of j-1)
         x = window_features(*(s[:, k:k + c] for s in sig), fb, norm)
         outs = [model(torch.from_numpy(x[i:i + batch])).numpy()[:, 0] for i in range(0, n, batch)]
-        est[:, k + c] = output_rpm(np.concatenate(outs), norm)
+        w = output_rpm(np.concatenate(outs), norm)
+        if lock is not None:
+            j = k + c - 1  # this step in the padded signals
+            w = lock.apply(w, est[:, k + c - 1], sig[2][:, j] + 1j * sig[3][:, j],
+                           sig[2][:, j - 1] + 1j * sig[3][:, j - 1], sig[0][:, j] + 1j * sig[1][:, j])
+        est[:, k + c] = w
     return est[:, c:]

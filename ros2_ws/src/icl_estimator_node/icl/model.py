@@ -1,7 +1,7 @@
 """The paper's estimator: a small decoder-only transformer, one readable file (nanoGPT style).
 
 Pre-LayerNorm blocks without biases, causal self-attention over the last `context` steps, and a
-linear head on the last token. Reference configuration: 8 layers, 4 heads, d_model 16, MLP 64,
+linear head on the last token (optionally plus the fed-back estimate: `residual_feedback`). Reference configuration: 8 layers, 4 heads, d_model 16, MLP 64,
 context 10, 5 inputs (i_alpha, i_beta, v_alpha, v_beta, previous estimate) -> ~25k parameters.
 """
 
@@ -24,6 +24,9 @@ class ModelConfig:
     d_model: int = 16
     d_mlp: int = 64
     context: int = 10
+    # True: the head predicts the correction to the fed-back estimate (last token's 5th input), so a
+    # small model keeps full precision at high speed where the target spans 0-4000 rpm; the paper's = False
+    residual_feedback: bool = False
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -105,7 +108,8 @@ class SpeedTransformer(nn.Module):
         h = self.embed(x) + self.pos[-t:]
         for blk in self.blocks:
             h = blk(h)
-        return self.head(self.ln_f(h[:, -1]))
+        y = self.head(self.ln_f(h[:, -1]))
+        return y + x[:, -1, -1:] if self.cfg.residual_feedback else y
 
     def n_params(self) -> int:
         return sum(p.numel() for p in self.parameters())

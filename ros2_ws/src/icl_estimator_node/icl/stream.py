@@ -86,20 +86,25 @@ class NumpyForward:
             h = h + np.moveaxis(y, -3, -2).reshape(lead + (t, d)) @ wproj
             z = self._ln(h, ln2) @ w1
             h = h + (0.5 * z * (1.0 + self._erf(z * 0.7071067811865476))) @ w2
-        return self._ln(h[..., -1, :], self.lnf) @ self.head_w + self.head_b
+        out = self._ln(h[..., -1, :], self.lnf) @ self.head_w + self.head_b
+        return out + x[..., -1, -1:] if self.cfg.residual_feedback else out
 
 
 class IclEstimator:
     """Streaming estimator. The published estimate passes a first-order low-pass of time constant
     `output_tau_s` (stored in the checkpoint, tuned on the validation recording by `bldc icl
-    tune-filter`; 0 = raw); the model's fed-back 5th input is always its raw output, as in training."""
+    tune-filter`; 0 = raw); the model's fed-back 5th input is always the unfiltered estimate, as in
+    training. A checkpoint with a `phase_lock` (the high-speed one, `bldc icl tune-lock`) passes the model
+    output through it (`icl.phaselock`); `phase_lock=False` gives the model's output alone."""
 
     def __init__(self, checkpoint=None, backend: str = "auto", name: str | None = None,
-                 output_tau_s: float | None = None):
+                 output_tau_s: float | None = None, phase_lock: bool = True):
+        from .phaselock import lock_of
         from .train import load_checkpoint
 
         path = Path(checkpoint) if checkpoint else default_checkpoint("low")
         self.model, self.norm, self.meta = load_checkpoint(path)
+        self.lock = lock_of(self.meta, self.norm) if phase_lock else None
         self.output_tau_s = float(self.meta.get("output_tau_s", 0.0) if output_tau_s is None else output_tau_s)
         if self.output_tau_s < 0:
             raise ValueError(f"output_tau_s must be >= 0 s, got {self.output_tau_s}")
@@ -135,7 +140,7 @@ class IclEstimator:
         self._sig = np.zeros((4, c))  # ia, ib, va, vb of the last c steps
         self._fb = np.zeros(c)        # estimate of the step before each of them (rpm)
         self._n = 0
-        self._last_rpm = 0.0  # raw model output (fed back)
+        self._last_rpm = 0.0  # unfiltered estimate (fed back)
         self._out_rpm = 0.0   # published, low-passed
         self.rejected = 0
 
@@ -152,6 +157,10 @@ class IclEstimator:
         self._fb[-1] = self._last_rpm
         x = window_features(self._sig[0], self._sig[1], self._sig[2], self._sig[3], self._fb, self.norm)
         y = float(output_rpm(np.asarray(self._fwd(x)).ravel()[0], self.norm))
+        if self.lock is not None and math.isfinite(y):
+            sg = self._sig
+            y = self.lock.step(y, self._last_rpm, complex(sg[2, -1], sg[3, -1]), complex(sg[2, -2], sg[3, -2]),
+                               complex(sg[0, -1], sg[1, -1]))
         if not math.isfinite(y):  # cannot happen with finite inputs; never let a NaN out regardless
             self.rejected += 1
             return Estimate(s.t_s, self._out_rpm * RAD_S_PER_RPM, name=self.name, valid=False)
