@@ -29,7 +29,15 @@ def cases():
 
 @pytest.fixture(scope="module")
 def diagnosed(cases):
-    return [run_diagnosis([c["fit"]], [c["holdout"]]) for c in cases]
+    # without the closed-loop replay (it costs a simulator batch per case; tested on two cases below)
+    return [run_diagnosis([c["fit"]], [c["holdout"]], closed_loop=False) for c in cases]
+
+
+@pytest.fixture(scope="module")
+def diagnosed_loop(cases):
+    """With the closed-loop replay: a mechanical (Coulomb) and an electrical (dead-time) case."""
+    return {c["cls"]: run_diagnosis([c["fit"]], [c["holdout"]]) for c in cases
+            if c["cls"] in ("coulomb_friction", "dead_time")}
 
 
 def test_residual_model_recovers_each_effect_of_the_simulator(cases, diagnosed):
@@ -89,6 +97,44 @@ def test_gap_localisation_and_json_contract(cases, diagnosed):
     assert {"speed_band", "current_band", "motion", "time", "frequency"} <= kinds
 
 
+def test_closed_loop_current_residual_sees_friction_and_ignores_electrical_effects(cases, diagnosed_loop):
+    """Replaying the reference through the simulated speed controller: a hidden Coulomb friction shows
+    in the q current the calibrated model needs (the real drive pushes Tc / kt more), far above the
+    replay's floor, and the fitted friction removes it; an electrical effect leaves it unchanged."""
+    cou, dt = diagnosed_loop["coulomb_friction"], diagnosed_loop["dead_time"]
+    assert cou["verdict"] == "coulomb_friction" and dt["verdict"] == "dead_time"
+    for part in ("fit", "holdout"):
+        gc, gd = cou["gap"][part], dt["gap"][part]
+        floor = gd["calibrated"]["iq_loop_a"]               # no load torque missing: the replay's floor
+        assert floor < 0.015, gd["calibrated"]
+        assert gc["calibrated"]["iq_loop_a"] > 5 * floor, (gc["calibrated"], floor)
+        tc = next(c for c in cases if c["cls"] == "coulomb_friction")["effect"]["coulomb_nm"]
+        kt = 1.5 * 7 * cou["calibration"]["fit"]["psi_wb"]
+        assert abs(gc["calibrated"]["iq_loop_a"] / (tc / kt) - 1) < 0.2   # ~ the steady Tc / kt
+        # the stiff-controller limit (torque balance in amperes) agrees with the replay
+        assert abs(gc["calibrated"]["iq_locked_a"] / gc["calibrated"]["iq_loop_a"] - 1) < 0.2
+        sh = gc["verdict_shrink_vs_calibrated"]
+        assert sh["iq_loop"] >= 0.7 and sh["current_model"] >= 0.7, sh
+        assert sh["current"] == pytest.approx(0.0, abs=0.02)             # the voltage replay cannot see it
+        # electrical effect: the closed-loop residual hardly moves, the combined follows the voltage replay
+        shd = gd["verdict_shrink_vs_calibrated"]
+        assert abs(shd["iq_loop"]) < 0.3 and abs(shd["current_model"] - shd["current"]) < 0.1, shd
+    # JSON contract: every gap dict carries the closed-loop keys, the combined is their quadrature sum
+    out = to_json(cou)
+    json.dumps(out)
+    dicts = [g for part in ("fit", "holdout") for k, g in out["gap"][part].items() if isinstance(g, dict) and "current_a" in g]
+    dicts += [e[w][part] for e in out["effects"] for w in ("gap_before", "gap_after") for part in e[w]]
+    assert len(dicts) > 20
+    for g in dicts:
+        assert {"iq_loop_a", "current_model_a", "iq_locked_a", "current_a"} <= set(g), g
+        assert g["current_model_a"] == pytest.approx(np.hypot(g["current_a"], g["iq_loop_a"]), rel=1e-3, abs=2e-6)
+    for f in out["gap"]["holdout_per_recording"]:
+        assert {"calibrated", "verdict", "shrink"} <= set(f["current_model"])
+    assert out["closed_loop"]["on"]
+    for r in out["closed_loop"]["recordings"]:   # the speed PI identified from the recording (simulator: 0.1)
+        assert abs(r["kp_a_per_rad_s"] / 0.1 - 1) < 0.15 and 1.0 < r["i_max_a"] < 1.3, r
+
+
 def test_harmonic_split_and_angle_reconstruction():
     rng = np.random.default_rng(0)
     th = np.cumsum(rng.uniform(0.2, 2.5, 3000))
@@ -118,7 +164,7 @@ def test_real_motor_verdict_shrinks_the_gap_on_held_out_files(real_files, valida
 
     fit = [load_recording(validation_file)]
     ho = [load_recording(f) for f in real_files if f != validation_file]
-    r = run_diagnosis(fit, ho)
+    r = run_diagnosis(fit, ho, closed_loop=False)   # the real-data bar is on the speed gap
     assert r["wall_s"] < 60
     assert r["verdict"] == "coulomb_friction", [(e["name"], e["shrink"]) for e in r["effects"]]
     tc = r["effects"][0]["params"]["coulomb_nm"]
@@ -135,7 +181,8 @@ def test_cli_diagnose_writes_json_and_report_and_rejects_bad_input(cases, tmp_pa
     f1, f2 = write_csv(c["fit"], tmp_path / "fit.csv"), write_csv(c["holdout"], tmp_path / "ho.csv")
     out = tmp_path / "d.json"
     r = subprocess.run(BLDC + ["diagnose", str(f1), "--holdout", str(f2), "--json", str(out), "--report",
-                               str(tmp_path / "rep")], capture_output=True, text=True, timeout=120, cwd=REPO)
+                               str(tmp_path / "rep"), "--closed-loop", "off"], capture_output=True, text=True, timeout=120,
+                       cwd=REPO)
     assert r.returncode == 0, r.stderr
     j = json.loads(out.read_text())
     assert j["verdict"] == "input_delay"

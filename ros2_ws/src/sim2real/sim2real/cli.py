@@ -18,6 +18,9 @@ def register(sub, bench):
     d.add_argument("--candidates", help="comma-separated subset of the effect library (default: all)")
     d.add_argument("--noise-reaction", choices=("auto", "on", "off"), default="auto",
                    help="fit the current loop's reaction to measurement noise as a nuisance (default: when the data shows it)")
+    d.add_argument("--closed-loop", choices=("on", "off"), default="on",
+                   help="replay the recorded reference through the simulated speed controller for every model "
+                        "(iq_loop_a, current_model_a in the gap dicts; costs two simulator batches)")
     d.set_defaults(func=cmd_diagnose)
 
     f = sub.add_parser("diagnose-finetune", help="fine-tune the transformer on the simulator with the diagnosed "
@@ -66,7 +69,7 @@ def cmd_diagnose(args):
     fit = [load_recording(p) for p in args.recordings]
     ho = [load_recording(p) for p in args.holdout or []]
     noise = {"auto": "auto", "on": True, "off": False}[args.noise_reaction]
-    res = run_diagnosis(fit, ho, cands, noise=noise)
+    res = run_diagnosis(fit, ho, cands, noise=noise, closed_loop=args.closed_loop == "on")
     if args.report:
         from .report import write_report
 
@@ -77,7 +80,8 @@ def cmd_diagnose(args):
     if args.json not in (None, "-"):
         v = out["gap"].get("holdout", out["gap"]["fit"])
         print(json.dumps({"verdict": out["verdict"], "confidence": out["confidence"],
-                          "gap": {k: {"current_a": x.get("current_a"), "speed_rpm": x.get("speed_rpm")}
+                          "gap": {k: {"current_a": x.get("current_a"), "speed_rpm": x.get("speed_rpm"),
+                                      "current_model_a": x.get("current_model_a")}
                                   for k, x in v.items() if isinstance(x, dict) and "current_a" in x},
                           "wall_s": out["wall_s_total"], "json": args.json}))
     return 0

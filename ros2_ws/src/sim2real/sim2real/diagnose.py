@@ -41,7 +41,7 @@ STRUCTURE_MAX = 0.3
 #: relative deviation from nominal beyond which the calibration itself is the finding
 PARAM_TOL = {"rs_ohm": 0.12, "ls_h": 0.3, "psi_wb": 0.08, "j_kgm2": 0.12}
 #: the gaps are floored at these before ratios are taken (a noise-free simulator has zero gaps)
-GAP_FLOOR = {"current": 2e-3, "speed": 0.02}
+GAP_FLOOR = {"current": 2e-3, "speed": 0.02, "current_model": 2e-3, "iq_loop": 2e-3}
 NOISE_GAIN_MIN = 0.2   # the noise-reaction nuisance goes on when it removes this share of the baseline loss
 
 
@@ -50,11 +50,13 @@ def _signals(recs):
 
 
 def _ch_key(ch):
-    return {"current": "current_a", "speed": "speed_rpm"}[ch]
+    return {"current": "current_a", "speed": "speed_rpm", "current_model": "current_model_a", "iq_loop": "iq_loop_a"}[ch]
 
 
 def _shrink(g0, g1, ch):
     f = GAP_FLOOR[ch]
+    if g0.get(_ch_key(ch)) is None or g1.get(_ch_key(ch)) is None:
+        return None
     a, b = max(g0[_ch_key(ch)], f), max(g1[_ch_key(ch)], f)
     return 1.0 - b / a
 
@@ -83,9 +85,18 @@ def _gap_brief(g):
     return {k: (round(v, 6) if isinstance(v, float) else v) for k, v in g.items()}
 
 
-def run_diagnosis(fit_recs, holdout_recs=(), candidates=CANDIDATES, noise: str | bool = "auto") -> dict:
-    """Diagnose; returns the JSON-able result plus '_internal' (problems and models, for the report)."""
+def run_diagnosis(fit_recs, holdout_recs=(), candidates=CANDIDATES, noise: str | bool = "auto",
+                  closed_loop: bool = True) -> dict:
+    """Diagnose; returns the JSON-able result plus '_internal' (problems and models, for the report).
+    closed_loop: replay the recorded reference through the simulated speed controller for every model
+    (closed_loop.py) and report `iq_loop_a` / `current_model_a` in the gap dicts (None when off)."""
     t0 = time.time()
+    reg = []  # (gap dict, problem, model): filled with the closed-loop residual once all models are fitted
+
+    def B(g, p, m):
+        b = _gap_brief(g)
+        reg.append((b, p, m))
+        return b
     fit_s = _signals(fit_recs)
     ho_s = _signals(holdout_recs)
     if not fit_s:
@@ -120,7 +131,7 @@ def run_diagnosis(fit_recs, holdout_recs=(), candidates=CANDIDATES, noise: str |
         d_fit = 2.0 * (_loss(base, ch) - _loss(m, ch))
         bic = d_fit - N_PARAMS[e] * math.log(_n(pf, ch))
         ent = {"name": e, "channel": ch, "params": m.physical().get(e, {}),
-               "gap_before": {"fit": _gap_brief(g_base)}, "gap_after": {"fit": _gap_brief(g1)},
+               "gap_before": {"fit": B(g_base, pf, base)}, "gap_after": {"fit": B(g1, pf, m)},
                "shrink_fit": round(_shrink(g_base, g1, ch), 4), "delta_bic_fit": round(bic, 1),
                "plausible": m.plausible(e)}
         if ph is not None:
@@ -129,8 +140,8 @@ def run_diagnosis(fit_recs, holdout_recs=(), candidates=CANDIDATES, noise: str |
             gh = gap_of(ph.residuals(mh))
             d_ho = 2.0 * (_loss(base_h, ch) - _loss(mh, ch))
             d_gen = 2.0 * (_loss(base_h, ch) - _loss(gen_h[ch], ch))
-            ent["gap_before"]["holdout"] = _gap_brief(g_base_h)
-            ent["gap_after"]["holdout"] = _gap_brief(gh)
+            ent["gap_before"]["holdout"] = B(g_base_h, ph, base_h)
+            ent["gap_after"]["holdout"] = B(gh, ph, mh)
             ent["shrink_holdout"] = round(_shrink(g_base_h, gh, ch), 4)
             ent["deviance_gain_holdout"] = round(d_ho, 1)
             sg = _shrink(g_base_h, gap_of(ph.residuals(gen_h[ch])), ch)
@@ -162,7 +173,7 @@ def run_diagnosis(fit_recs, holdout_recs=(), candidates=CANDIDATES, noise: str |
               "params": {"rs_scale": sc_fit["rs_ohm"], "ls_scale": sc_fit["ls_h"], "psi_scale": sc_fit["psi_wb"],
                          "j_scale": sc_fit["j_kgm2"]},
               "calibrated": base.base(),
-              "gap_before": {"fit": _gap_brief(g_nom)}, "gap_after": {"fit": _gap_brief(g_base)},
+              "gap_before": {"fit": B(g_nom, pf, nominal)}, "gap_after": {"fit": B(g_base, pf, base)},
               "shrink_fit": round(_shrink(g_nom, g_base, "current"), 4), "plausible": True}
         if ph is not None:
             sc_h = scales(gen_el_h, gen_me_h)
@@ -170,8 +181,8 @@ def run_diagnosis(fit_recs, holdout_recs=(), candidates=CANDIDATES, noise: str |
             both = [k for k in out if out[k] and abs(dev_h[k]) > PARAM_TOL[k] and np.sign(dev_h[k]) == np.sign(dev_fit[k])]
             pm["params_holdout"] = {"rs_scale": sc_h["rs_ohm"], "ls_scale": sc_h["ls_h"], "psi_scale": sc_h["psi_wb"],
                                     "j_scale": sc_h["j_kgm2"]}
-            pm["gap_before"]["holdout"] = _gap_brief(g_nom_h)
-            pm["gap_after"]["holdout"] = _gap_brief(g_base_h)
+            pm["gap_before"]["holdout"] = B(g_nom_h, ph, nominal_h)
+            pm["gap_after"]["holdout"] = B(g_base_h, ph, base_h)
             pm["shrink_holdout"] = round(_shrink(g_nom_h, g_base_h, "current"), 4)
         else:
             both = [k for k in out if out[k]]
@@ -189,9 +200,9 @@ def run_diagnosis(fit_recs, holdout_recs=(), candidates=CANDIDATES, noise: str |
         structure = {ch: round(_shrink(g_base, g_gen[ch], ch), 4) for ch in ("current", "speed")}
     dec = decide(entries, pm, candidates, g_base, structure)
     # --- how far: the verdict and the top few supported effects combined
-    gap = {"fit": {"nominal": _gap_brief(g_nom), "calibrated": _gap_brief(g_base)}}
+    gap = {"fit": {"nominal": B(g_nom, pf, nominal), "calibrated": B(g_base, pf, base)}}
     if ph is not None:
-        gap["holdout"] = {"nominal": _gap_brief(g_nom_h), "calibrated": _gap_brief(g_base_h)}
+        gap["holdout"] = {"nominal": B(g_nom_h, ph, nominal_h), "calibrated": B(g_base_h, ph, base_h)}
     supported = [e["name"] for e in dec["effects"] if e.get("supported") and e["name"] not in ("none", "parameter_mismatch")]
     combos = {}
     if dec["verdict"] not in ("none", "parameter_mismatch"):
@@ -202,19 +213,14 @@ def run_diagnosis(fit_recs, holdout_recs=(), candidates=CANDIDATES, noise: str |
     combo_models = {}
     for label, effs in combos.items():
         mc = models[effs[0]] if len(effs) == 1 else pf.fit(effs)
-        gap["fit"][label] = dict(_gap_brief(gap_of(pf.residuals(mc))), effects=list(effs))
+        gap["fit"][label] = B(gap_of(pf.residuals(mc)), pf, mc)
+        gap["fit"][label]["effects"] = list(effs)
         combo_models[label] = mc
         if ph is not None:
             mch = ph.fit(effs, frozen=mc)
             combo_models[label + "@holdout"] = mch
-            gap["holdout"][label] = dict(_gap_brief(gap_of(ph.residuals(mch))), effects=list(effs))
-    for part in gap.values():
-        if "verdict" in part:
-            ch = CHANNEL[dec["verdict"]]
-            part["verdict_shrink_vs_calibrated"] = {
-                "current": round(_shrink(part["calibrated"], part["verdict"], "current"), 4),
-                "speed": round(_shrink(part["calibrated"], part["verdict"], "speed"), 4),
-                "channel": ch}
+            gap["holdout"][label] = B(gap_of(ph.residuals(mch)), ph, mch)
+            gap["holdout"][label]["effects"] = list(effs)
     # per held-out recording (the real-data bar is per file)
     per_file = []
     if ph is not None and "verdict" in combo_models:
@@ -227,8 +233,36 @@ def run_diagnosis(fit_recs, holdout_recs=(), candidates=CANDIDATES, noise: str |
             g0, g1 = gap_of(p1.residuals(b1)), gap_of(p1.residuals(v1))
             ch = CHANNEL[dec["verdict"]]
             per_file.append({"recording": s.name, "channel": ch, "calibrated": round(g0[_ch_key(ch)], 6),
-                             "verdict": round(g1[_ch_key(ch)], 6), "shrink": round(_shrink(g0, g1, ch), 4)})
+                             "verdict": round(g1[_ch_key(ch)], 6), "shrink": round(_shrink(g0, g1, ch), 4),
+                             "current_model": {"calibrated": B(g0, p1, b1), "verdict": B(g1, p1, v1)}})
         gap["holdout_per_recording"] = per_file
+    # --- closed-loop replay of every model reported, one simulator batch; fill the gap dicts
+    t_loop = time.time()
+    loop_error = None
+    if closed_loop:
+        from .closed_loop import attach
+
+        try:
+            attach([(p, m) for _, p, m in reg])
+        except ValueError as exc:   # the simulator refused a model's data: report, keep the diagnosis
+            loop_error = str(exc).splitlines()[0]
+            for _, p, _ in reg:
+                p.loop_cache.clear()
+        for b, p, m in reg:
+            g = gap_of(p.residuals(m))
+            b.update({k: (round(g[k], 6) if g[k] is not None else None) for k in ("iq_loop_a", "current_model_a")})
+    t_loop = time.time() - t_loop
+    for f in per_file:
+        cm = f["current_model"]
+        cm["shrink"] = _r4(_shrink(cm["calibrated"], cm["verdict"], "current_model"))
+        for k in ("calibrated", "verdict"):
+            cm[k] = {key: cm[k][key] for key in ("current_a", "iq_loop_a", "iq_locked_a", "current_model_a")}
+    for part in (gap.get("fit"), gap.get("holdout")):
+        if part and "verdict" in part:
+            ch = CHANNEL[dec["verdict"]]
+            part["verdict_shrink_vs_calibrated"] = {
+                k: _r4(_shrink(part["calibrated"], part["verdict"], k)) for k in ("current", "speed", "current_model", "iq_loop")}
+            part["verdict_shrink_vs_calibrated"]["channel"] = ch
     # --- where (on the held-out recordings when there are any: the diagnosis' claim is checked there)
     from .localise import where as where_of
 
@@ -253,12 +287,28 @@ def run_diagnosis(fit_recs, holdout_recs=(), candidates=CANDIDATES, noise: str |
         "noise_reaction": noise_info,
         "candidates": list(candidates),
         "recordings": {"fit": [s.name for s in fit_s], "holdout": [s.name for s in ho_s]},
+        "closed_loop": dict(_loop_info(fit_s, ho_s, closed_loop, t_loop), error=loop_error),
         "wall_s": round(time.time() - t0, 3),
     }
     result["_internal"] = {"combo_models": combo_models, "entries": entries, "pm": pm, "g_base": g_base, "structure": structure, "pf": pf, "ph": ph, "base": base, "nominal": nominal, "models": models,
                            "base_h": base_h if ph is not None else None,
                            "gen": {"current": gen_el, "speed": gen_me}}
     return result
+
+
+def _r4(x):
+    return None if x is None else round(float(x), 4)
+
+
+def _loop_info(fit_s, ho_s, on, wall):
+    """The speed-loop setup the closed-loop replay identified on each recording."""
+    out = {"on": bool(on), "wall_s": round(wall, 3), "recordings": []}
+    if on:
+        for s in list(fit_s) + list(ho_s):
+            ls = s.meta.get("loop")
+            out["recordings"].append({"recording": s.name, **({k: round(float(v), 6) for k, v in ls.items() if np.ndim(v) == 0}
+                                                             if ls else {"replayed": False})})
+    return out
 
 
 def decide(entries, pm, candidates, g_base, structure) -> dict:

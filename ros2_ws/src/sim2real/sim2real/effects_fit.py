@@ -313,6 +313,12 @@ class Residuals:
     rss_me: float
     n_el: int
     n_me: int
+    #: closed-loop (reference-through-controller) q-current residual per recording, measured - simulated
+    #: iq at the samples (A, NaN on excluded samples); None where it was not replayed (closed_loop.py)
+    e_loop: list | None = None
+    #: its stiff-controller ("speed-locked") limit: the torque-balance residual of each window in
+    #: amperes of q current, (kt Int iq - B Int w - J dW - sum c Phi) / (kt_ref N Ts)
+    e_lock: list | None = None
 
 
 def _lstsq(A, y):
@@ -374,6 +380,10 @@ class Problem:
         self.scale_me = None
         self.z_ref = None      # (Rs, Ls) turning every model's voltage residual into current (the baseline's)
         self.j_ref = None      # J per recording turning every model's impulse residual into speed (the baseline's)
+        self.psi_ref = None    # psi turning every model's impulse residual into q current (the baseline's)
+        self.loop_cache = {}   # id(model) -> closed-loop iq residual per recording (closed_loop.attach)
+        self.base_model = None
+        self.loop_models = {}
 
     def set_scales(self):
         """Fix the robust scales at the calibrated baseline's, so every candidate's loss is comparable."""
@@ -381,6 +391,8 @@ class Problem:
         m = self.fit(())
         self.z_ref = (m.rs, m.ls)
         self.j_ref = list(m.j)
+        self.psi_ref = m.psi
+        self.base_model = m    # the calibrated baseline (closed_loop.py times the reference steps with it)
         self.scale_el = max(m.scale_el, SCALE_FLOOR_EL_V)
         self.scale_me = max(m.scale_me, SCALE_FLOOR_ME_RAD_S)
         return m
@@ -566,11 +578,18 @@ class Problem:
             ei.append(-e / z)
         ew = self.me_residual(m)
         eab = [e * np.exp(1j * s.theta) for s, e in zip(self.sigs, ei)]
+        kt_ref = 1.5 * self.sigs[0].pole_pairs * (self.psi_ref if self.psi_ref is not None else m.psi)
+        elock = []
+        for r, (s, e) in enumerate(zip(self.sigs, ew)):
+            jr = self.j_ref[r] if self.j_ref is not None else (m.j[r] if r < len(m.j) else NOMINAL.j_total_kgm2)
+            elock.append(e / RPM_PER_RAD_S * jr / (kt_ref * WINDOW * s.ts))
+        eloop = self.loop_cache.get(id(m))
         n_el = int(sum(np.isfinite(e.real).sum() for e in ev))
         rss_el = float(sum(np.nansum(np.abs(e) ** 2) for e in ev))
         n_me = int(sum(len(e) for e in ew))
         rss_me = float(sum(np.sum(e ** 2) for e in ew))
-        return Residuals(ev, ei, ew, self.mw, eab, [s.settled for s in self.sigs], [w.settled for w in self.mw], rss_el, rss_me, n_el, n_me)
+        return Residuals(ev, ei, ew, self.mw, eab, [s.settled for s in self.sigs], [w.settled for w in self.mw], rss_el, rss_me,
+                         n_el, n_me, e_loop=eloop, e_lock=elock)
 
 
 def gap_of(res: Residuals) -> dict:
@@ -578,7 +597,15 @@ def gap_of(res: Residuals) -> dict:
     step, where the 100 Hz snapshots of voltage and current belong to different states); `*_all`: RMS
     over every used sample (steps included). Current: the equivalent current residual
     -e_v / (Rs + j we Ls), |.| and per component in the encoder dq frame and the stationary frame;
-    voltage: the equation residual; speed: the torque balance over 0.1 s windows, in rpm."""
+    voltage: the equation residual; speed: the torque balance over 0.1 s windows, in rpm.
+
+    Closed loop (the mechanical part of the current residual): `iq_loop_a` = RMS over the settled
+    samples of measured - simulated q current in the closed-loop replay of the recorded reference
+    (closed_loop.py; None where not replayed); `current_model_a` = sqrt(current_a^2 + iq_loop_a^2),
+    the current residual of the whole plant model over the same samples (electrical part from the
+    voltage replay, mechanical part from the closed-loop replay); `iq_locked_a` = the stiff-controller
+    limit of the closed-loop residual: the torque-balance residual of the settled windows in amperes
+    (J dw_residual / (kt N Ts), kt of the calibrated baseline)."""
     def cat(lst, masks=None):
         if not lst:
             return np.zeros(0, complex)
@@ -592,7 +619,15 @@ def gap_of(res: Residuals) -> dict:
 
     def rms(x):
         return float(np.sqrt(np.mean(np.abs(x) ** 2))) if len(x) else float("nan")
-    return {"current_a": rms(ei), "speed_rpm": rms(ew), "voltage_v": rms(ev),
+    elock = np.concatenate([e[m] for e, m in zip(res.e_lock, res.settled_w)]) if res.e_lock else np.zeros(0)
+    iq_loop = None
+    if res.e_loop is not None and all(e is not None for e in res.e_loop):
+        el = np.concatenate([e[m & np.isfinite(e)] for e, m in zip(res.e_loop, res.settled)])
+        iq_loop = rms(el)
+    cur = rms(ei)
+    return {"current_a": cur, "speed_rpm": rms(ew), "voltage_v": rms(ev),
             "id_a": rms(ei.real), "iq_a": rms(ei.imag), "ialpha_a": rms(eab.real), "ibeta_a": rms(eab.imag),
             "current_all_a": rms(ei_all), "speed_all_rpm": rms(ew_all),
-            "n_samples": int(len(ei)), "n_windows": int(len(ew))}
+            "n_samples": int(len(ei)), "n_windows": int(len(ew)),
+            "iq_loop_a": iq_loop, "current_model_a": float(np.hypot(cur, iq_loop)) if iq_loop is not None else None,
+            "iq_locked_a": rms(elock)}

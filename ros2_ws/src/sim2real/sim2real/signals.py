@@ -105,6 +105,13 @@ def _reconstruct_angle(t, th_u, d, a0, a1):
     return PchipInterpolator(t[knots], th_u[knots])(t)
 
 
+def _has(rec, key):
+    try:
+        return key in rec
+    except TypeError:
+        return False
+
+
 def prepare(rec, pole_pairs: int = POLE_PAIRS, td0_s: float = TD0_S) -> Signals:
     t = np.asarray(rec["t"], float)
     ts = float(np.median(np.diff(t)))
@@ -164,4 +171,6 @@ def prepare(rec, pole_pairs: int = POLE_PAIRS, td0_s: float = TD0_S) -> Signals:
                    settled, jump, idle, event, pole_pairs,
                    meta={"jump_threshold_a": thr, "angle_extrapolated": bool(extrap), "angle_noise_rad": angle_noise,
                          "speed_ramp_samples": 5 if angle_noise > ANGLE_NOISE_RAD else 1,
-                         "angle_correction_rms_rad": float(np.sqrt(np.mean((th_log - th_u) ** 2)))})
+                         "angle_correction_rms_rad": float(np.sqrt(np.mean((th_log - th_u) ** 2))),
+                         # the logged speed reference (for the closed-loop replay), None if not logged
+                         "r_rpm": np.asarray(rec["r"], float).copy() if _has(rec, "r") else None})

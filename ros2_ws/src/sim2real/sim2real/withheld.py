@@ -106,6 +106,8 @@ def _channel_shrink(entry, key="current_a"):
         b, a = entry["gap_before"]["holdout"][key], entry["gap_after"]["holdout"][key]
     except (KeyError, TypeError):
         return float("nan")
+    if a is None or b is None:
+        return float("nan")
     return float(1.0 - a / b) if b > 0 else float("nan")
 
 
@@ -148,10 +150,11 @@ def run_benchmark(n_per_class: int = 4, seed: int = 0, log=None) -> dict:
     t0 = time.time()
     cases = make_cases(n_per_class, seed)
     sim_s = time.time() - t0
-    rows, diag_times = [], []
+    rows, diag_times, loop_times = [], [], []
     for c in cases:
         r = run_diagnosis([c["fit"]], [c["holdout"]])
         diag_times.append(r["wall_s"])
+        loop_times.append(r.get("closed_loop", {}).get("wall_s", 0.0))
         names = [e["name"] for e in r["effects"]]
         row = {"id": c["id"], "true": c["cls"], "verdict": r["verdict"], "confidence": r["confidence"],
                "top2": names[:2], "true_effect": {k: float(v) for k, v in c["effect"].items()}}
@@ -162,6 +165,11 @@ def run_benchmark(n_per_class: int = 4, seed: int = 0, log=None) -> dict:
             row["shrink_current_holdout"] = _channel_shrink(ent, "current_a")
             row["shrink_current_all_holdout"] = _channel_shrink(ent, "current_all_a")
             row["shrink_speed_holdout"] = _channel_shrink(ent, "speed_rpm")
+            # the whole plant model's current residual: voltage replay (electrical) + closed-loop
+            # replay of the reference through the simulated speed controller (mechanical)
+            row["shrink_current_model_holdout"] = _channel_shrink(ent, "current_model_a")
+            row["shrink_iq_loop_holdout"] = _channel_shrink(ent, "iq_loop_a")
+            row["shrink_iq_locked_holdout"] = _channel_shrink(ent, "iq_locked_a")
             if c["cls"] != "parameter_mismatch":
                 err = _param_error(c["cls"], c["effect"], ent.get("params", {}))
                 row["param_rel_error"] = None if err is None else round(float(err), 4)
@@ -175,7 +183,9 @@ def run_benchmark(n_per_class: int = 4, seed: int = 0, log=None) -> dict:
         if log:
             log(f"case {c['id']:3d} {c['cls']:18s} -> {r['verdict']:18s} ({r['wall_s']:.1f} s)"
                 + (f"; without it: {row['removed']['verdict']}" if "removed" in row else ""))
-    return summarise(rows, sim_s, diag_times, time.time() - t0, n_per_class, seed)
+    out = summarise(rows, sim_s, diag_times, time.time() - t0, n_per_class, seed)
+    out["timing"]["closed_loop_replay_median_s"] = round(float(np.median(loop_times)), 3)
+    return out
 
 
 def summarise(rows, sim_s, diag_times, wall_s, n_per_class, seed) -> dict:
@@ -201,6 +211,11 @@ def summarise(rows, sim_s, diag_times, wall_s, n_per_class, seed) -> dict:
         rs = [r for r in rows if r["true"] == cls]
         per_class[cls] = {"n": len(rs), "top1": round(sum(r["verdict"] == cls for r in rs) / max(1, len(rs)), 3),
                           "median_shrink_holdout": med("shrink_holdout", [r for r in rs if r["verdict"] == cls]),
+                          "median_shrink_current_model_holdout": med("shrink_current_model_holdout",
+                                                                     [r for r in rs if r["verdict"] == cls]),
+                          "median_shrink_current_voltage_replay_holdout": med("shrink_current_holdout",
+                                                                              [r for r in rs if r["verdict"] == cls]),
+                          "median_shrink_iq_loop_holdout": med("shrink_iq_loop_holdout", [r for r in rs if r["verdict"] == cls]),
                           "median_param_rel_error": med("param_rel_error", rs)}
     out = {
         "bench": "diagnose",
@@ -209,8 +224,15 @@ def summarise(rows, sim_s, diag_times, wall_s, n_per_class, seed) -> dict:
         "confusion": conf,
         "correct_verdicts": len(correct),
         "median_shrink_holdout_primary_channel": med("shrink_holdout", correct),
-        "median_shrink_current_holdout": med("shrink_current_holdout", correct),
-        "median_shrink_current_holdout_electrical_effects": med("shrink_current_holdout", el),
+        # the bar's figure: the current residual of the whole plant model (voltage replay + closed loop)
+        "median_shrink_current_model_holdout": med("shrink_current_model_holdout", correct),
+        "median_shrink_current_model_holdout_electrical_effects": med("shrink_current_model_holdout", el),
+        "median_shrink_current_model_holdout_mechanical_effects": med("shrink_current_model_holdout", me),
+        "median_shrink_iq_loop_holdout_mechanical_effects": med("shrink_iq_loop_holdout", me),
+        "median_shrink_iq_locked_holdout_mechanical_effects": med("shrink_iq_locked_holdout", me),
+        # the voltage-replay current residual alone (mechanical effects do not act on it)
+        "median_shrink_current_voltage_replay_holdout": med("shrink_current_holdout", correct),
+        "median_shrink_current_voltage_replay_holdout_electrical_effects": med("shrink_current_holdout", el),
         "median_shrink_current_all_samples_holdout": med("shrink_current_all_holdout", correct),
         "median_shrink_speed_holdout_mechanical_effects": med("shrink_speed_holdout", me),
         "per_class": per_class,
@@ -227,7 +249,10 @@ def summarise(rows, sim_s, diag_times, wall_s, n_per_class, seed) -> dict:
         "rows": rows,
     }
     out["bars"] = {"top1_ge_0.85": top1 >= 0.85,
-                   "median_current_shrink_holdout_ge_0.70": (out["median_shrink_current_holdout"] or 0) >= 0.70,
+                   "median_current_model_shrink_holdout_ge_0.70": (out["median_shrink_current_model_holdout"] or 0) >= 0.70,
+                   # reported, not the bar: the voltage replay alone
+                   "median_current_voltage_replay_shrink_holdout_ge_0.70":
+                       (out["median_shrink_current_voltage_replay_holdout"] or 0) >= 0.70,
                    "median_primary_shrink_holdout_ge_0.70": (out["median_shrink_holdout_primary_channel"] or 0) >= 0.70,
                    "diagnosis_le_60s": float(np.max(diag_times)) <= 60.0}
     return out
