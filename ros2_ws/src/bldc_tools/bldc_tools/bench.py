@@ -6,7 +6,9 @@ every sample and estimate (time.time_ns); estimates carry their sample's stamp (
 clock schedule, t0 + k ms), so `latency_ms` = estimate receipt - sample stamp (what a consumer sees,
 including the sim node's own publishing lag), `estimator_latency_ms` = estimate receipt - receipt of
 that sample at the meter (the estimator node alone), `sample_latency_ms` = sample receipt - stamp.
-Bars: samples and estimates missing <= 0.1 %, p99 latency <= 5 ms.
+The estimator nodes run with `publish_invalid:=true`, so a step the estimator itself declares invalid
+(warm-up, an EKF reset) still arrives (NaN speed) and is counted as `invalid`, apart from `missing`
+(never arrived: lost or late). Bars: samples and estimates missing <= 0.1 %, p99 latency <= 5 ms.
 
 recorder: a light synthetic source (1 kHz JointState with catch-up pacing + two 100 Hz estimate
 topics) -> the recorder; counts what the bag holds (read back with rosbags) against what was sent, and
@@ -18,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import signal
 import subprocess
@@ -110,7 +113,8 @@ def cmd_pipeline(args) -> int:
         raise RuntimeError(f"meter failed to start: {meter.stderr.read()[-2000:]}")
     procs = {}
     for n, spec in specs:
-        procs[spec.name] = subprocess.Popen(command(spec), stdout=open(tmp / f"{spec.name}.log", "w"),
+        procs[spec.name] = subprocess.Popen(command(spec) + ["--ros-args", "-p", "publish_invalid:=true"],
+                                            stdout=open(tmp / f"{spec.name}.log", "w"),
                                             stderr=subprocess.STDOUT, env=env, preexec_fn=pre)
     if args.record:
         bag = tmp / "pipeline.mcap"
@@ -192,7 +196,8 @@ def meter_main(argv=None) -> int:
     cap = a.expect + 20000
     s_recv = np.zeros(cap, np.int64)
     s_stamp = np.zeros(cap, np.int64)
-    e = {n: {"recv": np.zeros(cap // 5, np.int64), "stamp": np.zeros(cap // 5, np.int64), "n": 0} for n in names}
+    e = {n: {"recv": np.zeros(cap // 5, np.int64), "stamp": np.zeros(cap // 5, np.int64),
+             "valid": np.zeros(cap // 5, bool), "n": 0} for n in names}
     st = {"n": 0, "last": None, "cpu0": None}
 
     import struct
@@ -217,6 +222,7 @@ def meter_main(argv=None) -> int:
         if i < len(d["recv"]):
             d["recv"][i] = time.time_ns()
             d["stamp"][i] = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+            d["valid"][i] = math.isfinite(msg.twist.twist.angular.z)
         d["n"] = i + 1
         st["last"] = time.monotonic()
 
@@ -247,7 +253,7 @@ def meter_main(argv=None) -> int:
            "cpu_pct": round(100 * (st["cpu1"] - st["cpu0"]) / max(st["t1"] - st["t0"], 1e-9), 1) if n > 1 else None}
     for name, d in e.items():
         k = min(d["n"], len(d["recv"]))
-        rv, stp = d["recv"][:k], d["stamp"][:k]
+        rv, stp, val = d["recv"][:k], d["stamp"][:k], d["valid"][:k]
         if not k:
             res["estimates"][name] = {"received": 0, "missing": None, "missing_pct": 100.0,
                                       "latency_ms": _stats([]), "estimator_latency_ms": _stats([])}
@@ -259,7 +265,11 @@ def meter_main(argv=None) -> int:
         ok = (pos < uniq.size) & (uniq[np.minimum(pos, uniq.size - 1)] == stp)
         res["estimates"][name] = {
             "received": int(d["n"]), "unique": int(np.unique(stp).size), "expected": int(expected.size),
+            # declared invalid by the estimator (warm-up, resets): arrived, not lost
+            "invalid": int((~val).sum()), "invalid_at_s": [round((t - uniq[0]) / 1e9, 3) for t in stp[~val][:12]],
             "missing": missing, "missing_pct": round(100.0 * missing / max(1, expected.size), 4),
+            # where the gaps are (s after the first sample): at the ends = start-up/shutdown, inside = loss
+            "missing_at_s": [round((t - uniq[0]) / 1e9, 3) for t in np.setdiff1d(expected, got)[:5]],
             "latency_ms": _stats((rv - stp) / 1e6),
             "estimator_latency_ms": _stats((rv[ok] - recv_of[pos[ok]]) / 1e6)}
     print(json.dumps(res), flush=True)
