@@ -14,7 +14,27 @@ from .evaluate import evaluate_files, format_table
 
 
 
-def write_results(files, estimators, out_dir="docs", sim_eval: dict | None = None) -> dict:
+#: sim-to-sim results (`bldc icl sim-eval ... --json`) that the page summarises when they are present
+SIM_EVALS = (("icl_sim_eval_low.json", "icl (low speed)"), ("icl_sim_eval_high.json", "icl_high (phase lock)"),
+             ("icl_sim_eval_high_model_only.json", "icl_high, transformer alone (--no-lock)"))
+
+
+def sim_eval_lines(out: Path) -> list[str]:
+    rows = []
+    for name, label in SIM_EVALS:
+        if (out / name).exists():
+            d = json.loads((out / name).read_text())
+            rows.append(f"| {label} | {d['profile']}, {d['n_motors']} motors, seed {d['seed']} | {d['rmse_rpm']:.1f} | "
+                        f"{d['median_motor_rmse_rpm']:.1f} | {d['p90_motor_rmse_rpm']:.1f} | [{name}]({name}) |")
+    if not rows:
+        return []
+    return ["## Simulated motors outside the training seeds", "",
+            "`bldc icl sim-eval [--high-speed] --n 200 --json docs/...` (held-out motor draws, lab effects); by speed "
+            "band in the JSON files and in [icl.md](icl.md).", "",
+            "| estimator | profile | RMSE (rpm) | median motor | p90 motor | file |", "|---|---|---|---|---|---|", *rows, ""]
+
+
+def write_results(files, estimators, out_dir="docs") -> dict:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -78,8 +98,7 @@ def write_results(files, estimators, out_dir="docs", sim_eval: dict | None = Non
         for fname, f in res["files"].items():
             lines.append(f"| {fname} | " + " | ".join(f"{f[key].get(k, float('nan')):.1f}" for k in names) + " |")
         lines.append("")
-    if sim_eval:
-        lines += ["## Simulated motors outside the training seeds", "", "```json", json.dumps(sim_eval, indent=1), "```", ""]
+    lines += sim_eval_lines(out)
     lines += ["![estimates](figures/estimates_vs_encoder.png)", "", "![errors](figures/error_boxplot.png)", ""]
     (out / "results.md").write_text("\n".join(lines))
     (out / "results.json").write_text(json.dumps(res, indent=2) + "\n")
