@@ -98,3 +98,17 @@ def test_decimator_stays_on_the_grid_for_hours_of_wall_clock_stamps():
     # a late sample keeps the stream going, a jump back re-locks
     d.reset()
     assert d.accept(0.0) and not d.accept(0.001) and d.accept(0.0105) and d.accept(0.02) and d.accept(0.005)
+
+
+def test_results_page_summarises_the_sim_evaluations_present(tmp_path):
+    import json
+
+    from bldc_core.results import sim_eval_lines
+
+    assert sim_eval_lines(tmp_path) == []
+    (tmp_path / "icl_sim_eval_high.json").write_text(json.dumps(
+        {"profile": "random steps 250-2500 rpm, 20 s", "n_motors": 200, "seed": 7, "rmse_rpm": 39.81,
+         "median_motor_rmse_rpm": 5.43, "p90_motor_rmse_rpm": 9.88}))
+    rows = [ln for ln in sim_eval_lines(tmp_path) if ln.startswith("| icl_high")]
+    assert rows == ["| icl_high (phase lock) | random steps 250-2500 rpm, 20 s, 200 motors, seed 7 | 39.8 | 5.4 | 9.9 | "
+                    "[icl_sim_eval_high.json](icl_sim_eval_high.json) |"]
