@@ -249,6 +249,20 @@ def test_shipped_high_speed_checkpoint_locks_and_stream_equals_batch():
     stream = np.array([est.step(Sample(k * 0.01, va=va[k], vb=vb[k], ia=ia[k], ib=ib[k])).omega_rad_s
                        for k in range(len(truth[0]))])
     assert np.abs(stream * 60 / (2 * np.pi) - locked[0]).max() < 1e-2
+    # a corrupt sample at speed (never entered): the next advance spans 20 ms, the lock must not read
+    # it as 10 ms (that would put the estimate on another branch for good)
+    est.reset()
+    branch = 2 * lock.alias_limit_rpm
+    folded = np.abs((truth[0] + branch / 2) % branch - branch / 2)  # the error a 20 ms advance read as 10 ms gives
+    k_bad = int(np.argmax((truth[0] > 1000) & (folded > 200)))
+    assert k_bad > 0
+    out = []
+    for k in range(len(truth[0])):
+        smp = Sample(k * 0.01, va=math.nan, vb=vb[k], ia=ia[k], ib=ib[k]) if k == k_bad else \
+            Sample(k * 0.01, va=va[k], vb=vb[k], ia=ia[k], ib=ib[k])
+        out.append(est.step(smp).omega_rad_s * 60 / (2 * np.pi))
+    after = np.array(out[k_bad + 1:]) - truth[0, k_bad + 1:]
+    assert est.rejected == 1 and np.abs(after).max() < 100.0 and rmse(after) < 30.0
 
 
 def test_residual_feedback_head_adds_the_fed_back_estimate_in_every_backend():

@@ -141,6 +141,7 @@ class IclEstimator:
         self._fb = np.zeros(c)        # estimate of the step before each of them (rpm)
         self._n = 0
         self._last_rpm = 0.0  # unfiltered estimate (fed back)
+        self._t_prev = None   # stamp of the last sample entered into the window
         self._out_rpm = 0.0   # published, low-passed
         self.rejected = 0
 
@@ -159,8 +160,12 @@ class IclEstimator:
         y = float(output_rpm(np.asarray(self._fwd(x)).ravel()[0], self.norm))
         if self.lock is not None and math.isfinite(y):
             sg = self._sig
-            y = self.lock.step(y, self._last_rpm, complex(sg[2, -1], sg[3, -1]), complex(sg[2, -2], sg[3, -2]),
-                               complex(sg[0, -1], sg[1, -1]))
+            # the advance is measured over one sample period only: after a gap (rejected or missing
+            # samples) the previous phasor is not 10 ms old and the lock falls back to the model
+            dt = s.t_s - self._t_prev if self._t_prev is not None else float("nan")
+            v_prev = complex(sg[2, -2], sg[3, -2]) if abs(dt - self.lock.ts_s) < 0.25 * self.lock.ts_s else 0j
+            y = self.lock.step(y, self._last_rpm, complex(sg[2, -1], sg[3, -1]), v_prev, complex(sg[0, -1], sg[1, -1]))
+        self._t_prev = s.t_s
         if not math.isfinite(y):  # cannot happen with finite inputs; never let a NaN out regardless
             self.rejected += 1
             return Estimate(s.t_s, self._out_rpm * RAD_S_PER_RPM, name=self.name, valid=False)
