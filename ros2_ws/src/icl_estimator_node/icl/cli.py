@@ -96,13 +96,12 @@ def cmd_sim_eval(args):
 
 
 def cmd_tune_lock(args):
-    import numpy as np
     import torch
 
     from .infer import rollout
     from .phaselock import PhaseLock
     from .simeval import VALIDATION_SEED, score_eval, simulate_eval_set
-    from .train import load_checkpoint
+    from .train import load_checkpoint, update_checkpoint
 
     model, norm, _ = load_checkpoint(args.checkpoint)
     if not norm.demodulate_pole_pairs:
@@ -116,20 +115,17 @@ def cmd_tune_lock(args):
                                  truth, True)["rmse_rpm"]
     best = min((k for k in table if k != "model_only"), key=table.get)
     lock = PhaseLock.for_model(norm, max_step_rpm=best)
-    ck = torch.load(args.checkpoint, map_location="cpu", weights_only=False)
-    ck["phase_lock"] = {k: v for k, v in lock.to_dict().items() if k not in ("pole_pairs", "ts_s")}
-    ck["phase_lock_tuning"] = {"seed": VALIDATION_SEED, "n_motors": args.n, "profile": profile,
-                               "rmse_rpm_by_max_step_rpm": {str(k): v for k, v in table.items()}}
-    tmp = Path(str(args.checkpoint) + ".part")
-    torch.save(ck, tmp)
-    tmp.replace(args.checkpoint)
-    emit_json({"checkpoint": str(args.checkpoint), "phase_lock": ck["phase_lock"], **ck["phase_lock_tuning"]}, args.json)
+    entries = {"phase_lock": {k: v for k, v in lock.to_dict().items() if k not in ("pole_pairs", "ts_s")},
+               "phase_lock_tuning": {"seed": VALIDATION_SEED, "n_motors": args.n, "profile": profile,
+                                     "rmse_rpm_by_max_step_rpm": {str(k): v for k, v in table.items()}}}
+    update_checkpoint(args.checkpoint, **entries)
+    emit_json({"checkpoint": str(args.checkpoint), "phase_lock": entries["phase_lock"], **entries["phase_lock_tuning"]},
+              args.json)
     return 0
 
 
 def cmd_tune_filter(args):
     import numpy as np
-    import torch
     from scipy.signal import lfilter
 
     from bldc_core.estimator import run_estimator
@@ -138,6 +134,7 @@ def cmd_tune_filter(args):
     from bldc_core.units import TS_ESTIMATOR_S
 
     from .stream import IclEstimator
+    from .train import update_checkpoint
 
     est = IclEstimator(args.checkpoint, output_tau_s=0.0)
     recs = [load_recording(p) for p in args.on]
@@ -149,12 +146,8 @@ def cmd_tune_filter(args):
         table[tau] = float(np.mean([score(lfilter([a], [1, a - 1], raw), r["omega"])["rmse_rpm"]
                                     for raw, r in zip(raws, recs)]))
     best = min(table, key=table.get)
-    ck = torch.load(args.checkpoint, map_location="cpu", weights_only=False)
-    ck["output_tau_s"] = best
-    ck["output_tau_tuning"] = {"on": [Path(p).name for p in args.on], "rmse_rpm_by_tau_s": table}
-    tmp = Path(str(args.checkpoint) + ".part")
-    torch.save(ck, tmp)
-    tmp.replace(args.checkpoint)
+    update_checkpoint(args.checkpoint, output_tau_s=best,
+                      output_tau_tuning={"on": [Path(p).name for p in args.on], "rmse_rpm_by_tau_s": table})
     print(json.dumps({"checkpoint": str(args.checkpoint), "output_tau_s": best,
                       "rmse_rpm_by_tau_ms": {round(k * 1000): round(v, 2) for k, v in table.items()}}))
     return 0

@@ -109,6 +109,15 @@ def save_checkpoint(path, model, cfg, norm, step, history, opt=None, extra=None)
     os.replace(tmp, path)
 
 
+def update_checkpoint(path, **entries) -> None:
+    """Add or replace top-level entries of a checkpoint in place (atomic: written aside, then renamed)."""
+    ck = torch.load(path, map_location="cpu", weights_only=False)
+    ck.update(entries)
+    tmp = Path(str(path) + ".part")
+    torch.save(ck, tmp)
+    os.replace(tmp, path)
+
+
 def load_checkpoint(path):
     ck = torch.load(path, map_location="cpu", weights_only=False)
     if ck.get("format") != "bldc-icl-checkpoint-1":
